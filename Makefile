@@ -1,0 +1,41 @@
+# Two entry points for a fresh machine: `make demo` and `make test`.
+# Both create .venv with the interpreter named in .python-version (pyenv) and install the
+# pinned stack from pyproject.toml on first use.
+SHELL := /bin/bash
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+PYTHON_VERSION := $(shell cat .python-version)
+
+# Find a Python >= 3.12: the pyenv version named in .python-version, else python3.12 on PATH.
+BASE_PYTHON := $(shell \
+  for c in "$$(pyenv root 2>/dev/null)/versions/$(PYTHON_VERSION)/bin/python" \
+           "$$HOME/.pyenv/versions/$(PYTHON_VERSION)/bin/python" \
+           "$$(command -v python3.12)" "$$(command -v python3)"; do \
+    if [ -n "$$c" ] && [ -x "$$c" ] && "$$c" -c 'import sys; sys.exit(sys.version_info < (3, 12))' 2>/dev/null; then \
+      echo "$$c"; break; fi; done)
+
+.PHONY: demo test test-all venv clean
+
+$(STAMP): pyproject.toml .python-version
+	@if [ -z "$(BASE_PYTHON)" ]; then echo "error: no Python >= 3.12 found (expected pyenv $(PYTHON_VERSION) or python3.12 on PATH)" >&2; exit 1; fi
+	@echo "creating $(VENV) with $(BASE_PYTHON)"
+	$(BASE_PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[test,plot]'
+	@touch $(STAMP)
+
+venv: $(STAMP)
+
+demo: $(STAMP)
+	$(PY) -m experiments.demo
+
+test: $(STAMP)
+	$(PY) -m pytest -q tests
+
+# Everything, including tests marked slow.
+test-all: $(STAMP)
+	$(PY) -m pytest -q -m '' tests
+
+clean:
+	rm -rf $(VENV) .pytest_cache
