@@ -1,3 +1,29 @@
-"""Offline dataset layer: D4RL/Minari readers, the D4RL writer, the task registry and sampling."""
+"""Offline dataset layer: D4RL/Minari readers, the D4RL writer, the task registry and sampling.
 
+Data flow: a file (D4RL HDF5 or Minari) -> :class:`RawDataset` (per-step arrays, host) ->
+:func:`qlearning_dataset` under a named convention -> :class:`Transitions` (flat, host) ->
+:func:`to_device` -> :class:`Batch` (device pytree) -> :func:`sample` / :func:`sample_per_seed`.
+"""
+
+from cocoa_jax.data.buffer import Batch, sample, sample_per_seed, to_device
+from cocoa_jax.data.d4rl import (
+    RawDataset,
+    default_dataset_dir,
+    find_d4rl_file,
+    load_d4rl_hdf5,
+    load_task,
+    write_d4rl_hdf5,
+)
+from cocoa_jax.data.errors import DatasetError
+from cocoa_jax.data.minari import default_minari_dir, load_minari, write_minari
+from cocoa_jax.data.qlearning import (
+    CONVENTIONS,
+    DEFAULT_CONVENTION,
+    Transitions,
+    qlearning_dataset,
+    scale_rewards_by_return_range,
+    split_trajectories,
+    trajectory_ends,
+    trajectory_returns,
+)
 from cocoa_jax.data.tasks import ENVS, EnvSpec, Task, get_env_spec, normalized_score, parse_task

@@ -1,0 +1,51 @@
+"""A device-resident dataset pytree and jit-compatible uniform sampling.
+
+One copy of the dataset lives on the device and is shared by every vmapped seed: sampling takes one
+key per seed (``sample_per_seed``), so S seeds draw S independent batches from the same arrays
+without S copies of them. Sampling is uniform with replacement, as OfflineRL-Kit's ``ReplayBuffer``.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from cocoa_jax.data.qlearning import Transitions
+
+
+@struct.dataclass
+class Batch:
+    """A batch of transitions (also the type of the whole dataset; leading axis = rows)."""
+
+    observations: jax.Array
+    actions: jax.Array
+    rewards: jax.Array
+    next_observations: jax.Array
+    terminals: jax.Array  # float32, 1.0 where the env terminated
+
+    @property
+    def size(self) -> int:
+        return self.observations.shape[-2]
+
+
+def to_device(t: Transitions, dtype=jnp.float32) -> Batch:
+    """Move host transitions onto the default device as one pytree."""
+    return Batch(
+        observations=jnp.asarray(t.observations, dtype),
+        actions=jnp.asarray(t.actions, dtype),
+        rewards=jnp.asarray(t.rewards, dtype),
+        next_observations=jnp.asarray(t.next_observations, dtype),
+        terminals=jnp.asarray(t.terminals, dtype),
+    )
+
+
+def sample(data: Batch, key: jax.Array, batch_size: int) -> Batch:
+    """``batch_size`` rows drawn uniformly with replacement (jit-able; batch_size is static)."""
+    idx = jax.random.randint(key, (batch_size,), 0, data.observations.shape[0])
+    return jax.tree.map(lambda x: jnp.take(x, idx, axis=0), data)
+
+
+def sample_per_seed(data: Batch, keys: jax.Array, batch_size: int) -> Batch:
+    """One batch per key from the shared dataset: leaves get a leading seed axis [S, B, ...]."""
+    return jax.vmap(sample, in_axes=(None, 0, None))(data, keys, batch_size)
