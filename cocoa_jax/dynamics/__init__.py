@@ -1,0 +1,58 @@
+"""Forward and reverse probabilistic dynamics ensembles (OfflineRL-Kit / COCOA), trained vmapped over seeds."""
+
+from cocoa_jax.dynamics.checkpoint import CheckpointMismatchError, load_config, load_model, save_model
+from cocoa_jax.dynamics.ensemble import (
+    EnsembleConfig,
+    EnsembleModel,
+    EnsembleParams,
+    TerminationFn,
+    apply_network,
+    deterministic_step,
+    elite_mean_step,
+    forward_config,
+    init_model,
+    init_params,
+    mopo_penalty,
+    predict,
+    reverse_config,
+    sample_next_obs,
+    sample_step,
+    select_seed,
+    soft_clamp_logvar,
+)
+from cocoa_jax.dynamics.training import (
+    TrainState,
+    holdout_size,
+    make_forward_data,
+    make_reverse_data,
+    train_ensemble,
+)
+
+__all__ = [
+    "CheckpointMismatchError",
+    "EnsembleConfig",
+    "EnsembleModel",
+    "EnsembleParams",
+    "TerminationFn",
+    "TrainState",
+    "apply_network",
+    "deterministic_step",
+    "elite_mean_step",
+    "forward_config",
+    "holdout_size",
+    "init_model",
+    "init_params",
+    "load_config",
+    "load_model",
+    "make_forward_data",
+    "make_reverse_data",
+    "mopo_penalty",
+    "predict",
+    "reverse_config",
+    "sample_next_obs",
+    "sample_step",
+    "save_model",
+    "select_seed",
+    "soft_clamp_logvar",
+    "train_ensemble",
+]
