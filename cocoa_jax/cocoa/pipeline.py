@@ -1,0 +1,104 @@
+"""The COCOA preparation stages, in the reference order, for S seeds at once.
+
+    forward ensemble  ─────────────────────────────────────────────┐
+    reverse ensemble → anchor-seeking trajectories → anchor seeker ┴→ CocoaState [S]
+
+(cocoa_reference.md §1, stages A and B.) Each stage trains S independent models in one compiled
+program; seed i's models depend only on seed i's key. The result is what the +COCOA algorithms
+close over: the frozen seeker params and forward ensemble of each seed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cocoa_jax import dynamics
+from cocoa_jax.cocoa.anchor_seeker import SeekerConfig, train_anchor_seeker
+from cocoa_jax.cocoa.anchors import CocoaState
+from cocoa_jax.cocoa.reverse_rollout import ReverseRolloutConfig, generate_reverse_data
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class CocoaPipelineConfig:
+    """Settings of the preparation stages; defaults are the reference's."""
+
+    dynamics_hidden: tuple[int, ...] = (200, 200, 200, 200)
+    dynamics_members: int = 7
+    dynamics_elites: int = 5
+    dynamics_max_epochs: int | None = None  # None: train to early stop (reference)
+    reverse: ReverseRolloutConfig = ReverseRolloutConfig()
+    seeker: SeekerConfig = SeekerConfig()
+
+    def forward_config(self, obs_dim: int, act_dim: int) -> dynamics.EnsembleConfig:
+        return dataclasses.replace(dynamics.forward_config(obs_dim, act_dim), **self._ensemble_overrides())
+
+    def reverse_config(self, obs_dim: int, act_dim: int) -> dynamics.EnsembleConfig:
+        return dataclasses.replace(dynamics.reverse_config(obs_dim, act_dim), **self._ensemble_overrides())
+
+    def _ensemble_overrides(self) -> dict[str, Any]:
+        hidden = tuple(self.dynamics_hidden)
+        # The reference's per-layer decays are for 4 hidden layers; for another depth keep its first
+        # hidden-layer values (repeating the last one) and its output-layer value.
+        base = dynamics.EnsembleConfig(obs_dim=1, act_dim=1).weight_decays
+        hidden_wd = [base[min(i, len(base) - 2)] for i in range(len(hidden))]
+        return dict(hidden=hidden, weight_decays=tuple(hidden_wd) + (base[-1],),
+                    num_members=self.dynamics_members, num_elites=self.dynamics_elites,
+                    max_epochs=self.dynamics_max_epochs)
+
+
+def fit_cocoa(
+    data: dict[str, np.ndarray],
+    key: jax.Array,
+    num_seeds: int,
+    cfg: CocoaPipelineConfig = CocoaPipelineConfig(),
+    progress: bool = False,
+) -> tuple[CocoaState, dict[str, Any]]:
+    """Train forward + reverse ensembles and the anchor seeker for ``num_seeds`` seeds.
+
+    Args:
+      data: transitions with ``observations, actions, next_observations, rewards`` (the
+        ``stored_next`` convention: dynamics need true next states on terminal rows).
+      key: one key; stage keys are split from it, then per-seed keys inside each stage.
+
+    Returns:
+      ``(CocoaState with a leading [S] axis, info)``; info has per-stage timings and the dynamics'
+      holdout MSE and epochs per seed.
+    """
+    obs_dim, act_dim = data["observations"].shape[1], data["actions"].shape[1]
+    k_fwd, k_rev, k_roll, k_seek = jax.random.split(key, 4)
+    info: dict[str, Any] = {}
+
+    t0 = time.perf_counter()
+    forward, f_info = dynamics.train_ensemble(cfg.forward_config(obs_dim, act_dim), data, k_fwd,
+                                              num_seeds=num_seeds, progress=progress, desc="forward dynamics")
+    info["forward"] = {"epochs": f_info["epochs"].tolist(), "holdout_mse": f_info["holdout_mse"].tolist(),
+                       "seconds": time.perf_counter() - t0}
+    t0 = time.perf_counter()
+    reverse, r_info = dynamics.train_ensemble(cfg.reverse_config(obs_dim, act_dim), data, k_rev,
+                                              num_seeds=num_seeds, progress=progress, desc="reverse dynamics")
+    info["reverse"] = {"epochs": r_info["epochs"].tolist(), "holdout_mse": r_info["holdout_mse"].tolist(),
+                       "seconds": time.perf_counter() - t0}
+
+    t0 = time.perf_counter()
+    next_obs = jnp.asarray(data["next_observations"], jnp.float32)
+    actions = jnp.asarray(data["actions"], jnp.float32)
+    gen = jax.jit(jax.vmap(lambda m, k: generate_reverse_data(m, next_obs, actions, k, cfg.reverse)))
+    reverse_data = gen(reverse, jax.random.split(k_roll, num_seeds))
+    jax.block_until_ready(reverse_data)
+    info["reverse_rollouts"] = {"transitions_per_seed": int(reverse_data.obs.shape[1]),
+                                "seconds": time.perf_counter() - t0}
+
+    t0 = time.perf_counter()
+    seeker_params, s_info = train_anchor_seeker(reverse_data, k_seek, cfg.seeker, num_seeds=num_seeds)
+    info["seeker"] = {"epochs": np.asarray(s_info["num_epochs"]).tolist(), "seconds": time.perf_counter() - t0}
+    log.info("COCOA models ready: %s", info)
+    return CocoaState(seeker_params=seeker_params, model=forward), info

@@ -1,0 +1,443 @@
+"""Networks for every algorithm, each in a plain and a COCOA (bilinear transduction) variant.
+
+Interface (the one thing the algorithms need to know)
+----------------------------------------------------
+Every actor / critic / value module is called as::
+
+    module.apply(params, obs, action=None, anchor=None)
+
+* ``NetConfig.cocoa == False`` ("alone"): a plain MLP on ``obs`` (critics: on ``concat(obs, action)``);
+  ``anchor`` is ignored, so the algorithms can always pass it.
+* ``NetConfig.cocoa == True`` ("+COCOA"): ``anchor`` is required (ValueError otherwise). The module forms
+  ``delta = obs - anchor`` itself and runs the bilinear block
+  ``z_t = <f(delta[, a])_t, g(anchor[, a])_t>``, t = 1..T, then the post-bilinear MLP and the head
+  (cocoa_reference.md §8). Anchors come from :mod:`cocoa_jax.cocoa.anchors` and are already wrapped in
+  ``stop_gradient``.
+
+Any number of leading batch axes is supported; the feature axis is last.
+
+Outputs
+* ``TanhGaussianActor`` (CQL/MOPO/MOBILE) -> :class:`TanhGaussian` (mu, log_std), log_std hard-clamped to
+  [-5, 2]; ``.sample_and_log_prob(key)`` uses the Kit's exact log-prob (1e-6 inside the log).
+* ``GaussianActor`` (IQL) -> :class:`DiagGaussian` (mean = max_a·tanh(Linear), state-independent, unclamped
+  log_std parameter initialised to 0).
+* ``DeterministicActor`` (BC) -> action = max_a·tanh(Linear).
+* ``Critic`` -> Q of shape ``batch`` (``num_critics > 1``: ``[num_critics, *batch]``, an ``nn.vmap``
+  ensemble with independently initialised members).
+* ``ValueNet`` (IQL V) -> V of shape ``batch``.
+
+Build them with :func:`make_actor`, :func:`make_critic`, :func:`make_value`, from a :class:`NetConfig`
+(``network_defaults(algo, cocoa)`` gives the reference sizes and initialisation per algorithm), or all of
+an algorithm's at once with ``make_networks(algo, act_dim, cocoa)``. "Alone" vs "+COCOA" is that one flag.
+
+Parameters of a ``CriticEnsemble`` carry a leading member axis (``params['params']['critics']``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable, NamedTuple, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+Array = jax.Array
+
+LN_EPS = 1e-5  # torch nn.LayerNorm default; flax's default is 1e-6
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # Kit TanhDiagGaussian hard clamp
+INITS = ("torch", "orthogonal", "flax")
+ACTOR_KINDS = ("tanh_gaussian", "gaussian", "deterministic")
+
+
+# --------------------------------------------------------------------------------------------------
+# Initialisation
+# --------------------------------------------------------------------------------------------------
+
+
+def _uniform_fan_in(fan_in: int) -> Callable:
+    bound = 1.0 / math.sqrt(fan_in) if fan_in > 0 else 0.0
+
+    def init(key, shape, dtype=jnp.float32):
+        return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+    return init
+
+
+def _inits(init: str, fan_in: int) -> tuple[Callable, Callable]:
+    """(kernel_init, bias_init) for one Linear layer with ``fan_in`` inputs."""
+    if init == "torch":
+        # torch nn.Linear: kaiming_uniform(a=√5) == U(±1/√fan_in) for weights, and U(±1/√fan_in) bias.
+        return _uniform_fan_in(fan_in), _uniform_fan_in(fan_in)
+    if init == "orthogonal":
+        # run_iql.py re-initialises every Linear: orthogonal(gain=√2), zero bias.
+        return nn.initializers.orthogonal(scale=math.sqrt(2.0)), nn.initializers.zeros
+    if init == "flax":
+        return nn.initializers.lecun_normal(), nn.initializers.zeros
+    raise ValueError(f"unknown init {init!r}: expected one of {INITS}")
+
+
+class Linear(nn.Module):
+    """Dense layer whose bias init may depend on fan_in (needed for torch-style init)."""
+
+    features: int
+    init_scheme: str = "torch"
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        fan_in = x.shape[-1]
+        k_init, b_init = _inits(self.init_scheme, fan_in)
+        kernel = self.param("kernel", k_init, (fan_in, self.features))
+        bias = self.param("bias", b_init, (self.features,))
+        return x @ kernel + bias
+
+
+# --------------------------------------------------------------------------------------------------
+# MLP and the bilinear block
+# --------------------------------------------------------------------------------------------------
+
+
+class MLP(nn.Module):
+    """Linear -> ReLU [-> LayerNorm] per hidden layer; optional output Linear [-> LayerNorm].
+
+    Mirrors the reference ``MLP``: ``layernorm`` puts a LayerNorm after every ReLU *and* after the output
+    Linear (if ``output_dim`` is set). With ``output_dim=None`` there is no output layer (Kit backbone).
+    """
+
+    hidden_dims: Sequence[int]
+    output_dim: int | None = None
+    layernorm: bool = False
+    init_scheme: str = "torch"
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        for h in self.hidden_dims:
+            x = nn.relu(Linear(h, self.init_scheme)(x))
+            if self.layernorm:
+                x = nn.LayerNorm(epsilon=LN_EPS)(x)
+        if self.output_dim is not None:
+            x = Linear(self.output_dim, self.init_scheme)(x)
+            if self.layernorm:
+                x = nn.LayerNorm(epsilon=LN_EPS)(x)
+        return x
+
+
+class BilinearBlock(nn.Module):
+    """z_t = Σ_k f(u)_{t,k} · g(v)_{t,k}: two MLPs in -> tr_hidden_dims -> T·d, T = tr_hidden_dims[-1].
+
+    LayerNorm after every hidden ReLU and over the whole T·d output of f and g (reference §8, flag
+    ``asp_layernorm`` default True). Output index = t·d + k (row-major reshape to [T, d]). No bias, no scale.
+    """
+
+    tr_hidden_dims: Sequence[int]
+    embedding_dim: int
+    layernorm: bool = True
+    init_scheme: str = "torch"
+
+    @nn.compact
+    def __call__(self, u: Array, v: Array) -> Array:
+        t = self.tr_hidden_dims[-1]
+        d = self.embedding_dim
+        f = MLP(self.tr_hidden_dims, t * d, self.layernorm, self.init_scheme, name="f")(u)
+        g = MLP(self.tr_hidden_dims, t * d, self.layernorm, self.init_scheme, name="g")(v)
+        f = f.reshape(*f.shape[:-1], t, d)
+        g = g.reshape(*g.shape[:-1], t, d)
+        return jnp.einsum("...td,...td->...t", f, g)
+
+
+# --------------------------------------------------------------------------------------------------
+# Config
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class NetConfig:
+    """Sizes and init of one algorithm's actor/critic/value (all share one config, as in the reference)."""
+
+    cocoa: bool = False  # False: plain MLP ("alone"); True: bilinear transduction ("+COCOA")
+    hidden_dims: tuple[int, ...] = (256, 256)  # plain MLP, or the post-bilinear MLP when cocoa
+    tr_hidden_dims: tuple[int, ...] = (64, 64)  # f/g hidden layers (cocoa only); T = last entry
+    embedding_dim: int = 4  # d (cocoa only)
+    tr_layernorm: bool = True  # LN inside f/g (reference --asp_layernorm, default True)
+    layernorm: bool = False  # LN after each ReLU of the plain/post-bilinear MLP (reference --layernorm, default False)
+    init: str = "torch"  # 'torch' U(±1/√fan_in) | 'orthogonal' (IQL, gain √2, zero bias) | 'flax'
+
+    def __post_init__(self):
+        if self.init not in INITS:
+            raise ValueError(f"NetConfig.init={self.init!r}: expected one of {INITS}")
+        if self.cocoa and (not self.tr_hidden_dims or self.embedding_dim < 1):
+            raise ValueError(
+                "NetConfig with cocoa=True needs non-empty tr_hidden_dims and embedding_dim >= 1, got "
+                f"tr_hidden_dims={self.tr_hidden_dims}, embedding_dim={self.embedding_dim}"
+            )
+
+
+# Reference tables: offlinerlkit.md §0 (plain) and cocoa_reference.md §8 (COCOA: tr_hidden, d, post-MLP).
+_PLAIN = {"bc": (256, 256), "cql": (256, 256, 256), "iql": (256, 256), "mopo": (256, 256), "mobile": (256, 256)}
+_COCOA = {
+    "cql": ((256, 256, 256), 32, (256, 256, 256)),
+    "iql": ((64, 64), 4, (100, 100)),
+    "mopo": ((64, 64), 4, (100, 100)),
+    "mobile": ((64, 64), 4, (100, 100)),
+}
+_INIT = {"bc": "torch", "cql": "torch", "iql": "orthogonal", "mopo": "torch", "mobile": "torch"}
+
+
+def network_defaults(algo: str, cocoa: bool) -> NetConfig:
+    """Reference default sizes/init for ``algo`` in {'bc','cql','iql','mopo','mobile'}.
+
+    BC+COCOA has no reference sizes (the authors report BC alone only), so it raises; build a
+    ``NetConfig`` by hand if you want it.
+    """
+    algo_l = algo.lower()
+    if algo_l not in _PLAIN:
+        raise ValueError(f"unknown algo {algo!r}: expected one of {sorted(_PLAIN)}")
+    if not cocoa:
+        return NetConfig(cocoa=False, hidden_dims=_PLAIN[algo_l], init=_INIT[algo_l])
+    if algo_l not in _COCOA:
+        raise ValueError(
+            f"no reference COCOA network sizes for algo {algo!r} (have {sorted(_COCOA)}); "
+            "construct NetConfig(cocoa=True, ...) explicitly"
+        )
+    tr, d, hidden = _COCOA[algo_l]
+    return NetConfig(cocoa=True, hidden_dims=hidden, tr_hidden_dims=tr, embedding_dim=d, init=_INIT[algo_l])
+
+
+# --------------------------------------------------------------------------------------------------
+# Trunk: plain MLP or bilinear block + post-bilinear MLP
+# --------------------------------------------------------------------------------------------------
+
+
+def _cat(x: Array, action: Array | None) -> Array:
+    if action is None:
+        return x
+    # allow e.g. obs [B, n] with action [R, B, m] (CQL repeats) by broadcasting leading axes
+    lead = jnp.broadcast_shapes(x.shape[:-1], action.shape[:-1])
+    x = jnp.broadcast_to(x, (*lead, x.shape[-1]))
+    action = jnp.broadcast_to(action, (*lead, action.shape[-1]))
+    return jnp.concatenate([x, action], axis=-1)
+
+
+class Trunk(nn.Module):
+    """Features before the head. Plain: MLP(concat(obs[, a])). COCOA: MLP(bilinear(Δ[, a], s̃[, a]))."""
+
+    cfg: NetConfig
+
+    @nn.compact
+    def __call__(self, obs: Array, action: Array | None = None, anchor: Array | None = None) -> Array:
+        c = self.cfg
+        if not c.cocoa:
+            return MLP(c.hidden_dims, None, c.layernorm, c.init, name="mlp")(_cat(obs, action))
+        if anchor is None:
+            raise ValueError(f"{self.__class__.__name__} built with cocoa=True needs anchor=, got None")
+        if anchor.shape[-1] != obs.shape[-1]:
+            raise ValueError(f"anchor feature size {anchor.shape[-1]} != obs feature size {obs.shape[-1]}")
+        delta = obs - anchor
+        z = BilinearBlock(c.tr_hidden_dims, c.embedding_dim, c.tr_layernorm, c.init, name="bilinear")(
+            _cat(delta, action), _cat(jnp.broadcast_to(anchor, delta.shape), action)
+        )
+        return MLP(c.hidden_dims, None, c.layernorm, c.init, name="mlp")(z)
+
+
+# --------------------------------------------------------------------------------------------------
+# Distributions (pure pytrees)
+# --------------------------------------------------------------------------------------------------
+
+
+@struct.dataclass
+class TanhGaussian:
+    """a = max_a·tanh(u), u ~ N(mu, exp(log_std)²)  (Kit TanhDiagGaussian)."""
+
+    mu: Array
+    log_std: Array
+    max_action: float = struct.field(pytree_node=False, default=1.0)
+
+    def sample_and_log_prob(self, key: Array) -> tuple[Array, Array]:
+        """Reparameterised sample and its log-prob, evaluated at the pre-tanh sample (no arctanh)."""
+        std = jnp.exp(self.log_std)
+        u = self.mu + std * jax.random.normal(key, self.mu.shape, self.mu.dtype)
+        a = self.max_action * jnp.tanh(u)
+        return a, self._log_prob_pre_tanh(u, a)
+
+    def _log_prob_pre_tanh(self, u: Array, a: Array) -> Array:
+        logp_u = _normal_log_prob(u, self.mu, self.log_std).sum(-1)
+        # Kit: 1e-6 inside the log, not the softplus identity.
+        m = self.max_action
+        return logp_u - jnp.log(m * (1.0 - (a / m) ** 2) + 1e-6).sum(-1)
+
+    def log_prob(self, a: Array) -> Array:
+        """Log-prob of a given action (Kit's arctanh fallback, with (1±x) clamped at ≥ 1e-6)."""
+        x = a / self.max_action
+        u = 0.5 * (jnp.log(jnp.maximum(1.0 + x, 1e-6)) - jnp.log(jnp.maximum(1.0 - x, 1e-6)))
+        return self._log_prob_pre_tanh(u, a)
+
+    def mode(self) -> Array:
+        return self.max_action * jnp.tanh(self.mu)
+
+
+@struct.dataclass
+class DiagGaussian:
+    """N(mean, exp(log_std)²) without squashing (Kit DiagGaussian, used by IQL)."""
+
+    mean: Array
+    log_std: Array
+    max_action: float = struct.field(pytree_node=False, default=1.0)
+
+    def log_prob(self, a: Array) -> Array:
+        return _normal_log_prob(a, self.mean, jnp.broadcast_to(self.log_std, self.mean.shape)).sum(-1)
+
+    def sample(self, key: Array) -> Array:
+        return self.mean + jnp.exp(self.log_std) * jax.random.normal(key, self.mean.shape, self.mean.dtype)
+
+    def mode(self) -> Array:
+        # eval action = mean, clipped to the action bounds (Kit IQL select_action)
+        return jnp.clip(self.mean, -self.max_action, self.max_action)
+
+
+def _normal_log_prob(x: Array, mu: Array, log_std: Array) -> Array:
+    return -0.5 * ((x - mu) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * math.log(2.0 * math.pi)
+
+
+# --------------------------------------------------------------------------------------------------
+# Actors, critic, value
+# --------------------------------------------------------------------------------------------------
+
+
+class TanhGaussianActor(nn.Module):
+    cfg: NetConfig
+    act_dim: int
+    max_action: float = 1.0
+
+    @nn.compact
+    def __call__(self, obs: Array, action: Array | None = None, anchor: Array | None = None) -> TanhGaussian:
+        h = Trunk(self.cfg, name="trunk")(obs, None, anchor)  # actor never sees an action input
+        mu = Linear(self.act_dim, self.cfg.init, name="mu")(h)
+        log_std = jnp.clip(Linear(self.act_dim, self.cfg.init, name="log_std")(h), LOG_STD_MIN, LOG_STD_MAX)
+        return TanhGaussian(mu, log_std, self.max_action)
+
+
+class GaussianActor(nn.Module):
+    cfg: NetConfig
+    act_dim: int
+    max_action: float = 1.0
+
+    @nn.compact
+    def __call__(self, obs: Array, action: Array | None = None, anchor: Array | None = None) -> DiagGaussian:
+        h = Trunk(self.cfg, name="trunk")(obs, None, anchor)
+        mean = self.max_action * jnp.tanh(Linear(self.act_dim, self.cfg.init, name="mu")(h))
+        log_std = self.param("log_std", nn.initializers.zeros, (self.act_dim,))
+        return DiagGaussian(mean, log_std, self.max_action)
+
+
+class DeterministicActor(nn.Module):
+    cfg: NetConfig
+    act_dim: int
+    max_action: float = 1.0
+
+    @nn.compact
+    def __call__(self, obs: Array, action: Array | None = None, anchor: Array | None = None) -> Array:
+        h = Trunk(self.cfg, name="trunk")(obs, None, anchor)
+        return self.max_action * jnp.tanh(Linear(self.act_dim, self.cfg.init, name="out")(h))
+
+
+class Critic(nn.Module):
+    """Q(s, a). COCOA: the action is concatenated to both Δ and s̃."""
+
+    cfg: NetConfig
+
+    @nn.compact
+    def __call__(self, obs: Array, action: Array | None = None, anchor: Array | None = None) -> Array:
+        if action is None:
+            raise ValueError("Critic needs action=, got None")
+        h = Trunk(self.cfg, name="trunk")(obs, action, anchor)
+        return Linear(1, self.cfg.init, name="out")(h)[..., 0]
+
+
+class CriticEnsemble(nn.Module):
+    """``num_critics`` independent critics; output ``[num_critics, *batch]``."""
+
+    cfg: NetConfig
+    num_critics: int = 2
+
+    @nn.compact
+    def __call__(self, obs: Array, action: Array | None = None, anchor: Array | None = None) -> Array:
+        vm = nn.vmap(
+            Critic,
+            variable_axes={"params": 0},
+            split_rngs={"params": True},
+            in_axes=None,
+            out_axes=0,
+            axis_size=self.num_critics,
+        )
+        return vm(self.cfg, name="critics")(obs, action, anchor)
+
+
+class ValueNet(nn.Module):
+    """V(s) (IQL)."""
+
+    cfg: NetConfig
+
+    @nn.compact
+    def __call__(self, obs: Array, action: Array | None = None, anchor: Array | None = None) -> Array:
+        h = Trunk(self.cfg, name="trunk")(obs, None, anchor)
+        return Linear(1, self.cfg.init, name="out")(h)[..., 0]
+
+
+def make_actor(cfg: NetConfig, act_dim: int, kind: str = "tanh_gaussian", max_action: float = 1.0) -> nn.Module:
+    """kind: 'tanh_gaussian' (CQL/MOPO/MOBILE) | 'gaussian' (IQL) | 'deterministic' (BC)."""
+    table = {"tanh_gaussian": TanhGaussianActor, "gaussian": GaussianActor, "deterministic": DeterministicActor}
+    if kind not in table:
+        raise ValueError(f"unknown actor kind {kind!r}: expected one of {ACTOR_KINDS}")
+    return table[kind](cfg, act_dim, max_action)
+
+
+def make_critic(cfg: NetConfig, num_critics: int = 1) -> nn.Module:
+    """One critic (output ``batch``) or an ensemble (output ``[num_critics, *batch]``)."""
+    if num_critics < 1:
+        raise ValueError(f"num_critics must be >= 1, got {num_critics}")
+    return Critic(cfg) if num_critics == 1 else CriticEnsemble(cfg, num_critics)
+
+
+def make_value(cfg: NetConfig) -> nn.Module:
+    return ValueNet(cfg)
+
+
+def actor_kind_for(algo: str) -> str:
+    """The reference actor head per algorithm."""
+    table = {"bc": "deterministic", "cql": "tanh_gaussian", "iql": "gaussian", "mopo": "tanh_gaussian",
+             "mobile": "tanh_gaussian"}
+    try:
+        return table[algo.lower()]
+    except KeyError:
+        raise ValueError(f"unknown algo {algo!r}: expected one of {sorted(table)}") from None
+
+
+class AlgoNetworks(NamedTuple):
+    """The modules of one algorithm; ``value`` is None except for IQL."""
+
+    config: NetConfig
+    actor: nn.Module
+    critic: nn.Module
+    value: nn.Module | None
+
+
+def make_networks(algo: str, act_dim: int, cocoa: bool, num_critics: int = 2, max_action: float = 1.0,
+                  config: NetConfig | None = None) -> AlgoNetworks:
+    """Reference networks for ``algo`` alone (``cocoa=False``) or +COCOA; ``config`` overrides the defaults.
+
+    BC has no critic (``critic`` is None as well).
+    """
+    cfg = config if config is not None else network_defaults(algo, cocoa)
+    if cfg.cocoa != cocoa:
+        raise ValueError(f"make_networks(cocoa={cocoa}) got a NetConfig with cocoa={cfg.cocoa}")
+    algo_l = algo.lower()
+    actor = make_actor(cfg, act_dim, actor_kind_for(algo_l), max_action)
+    critic = None if algo_l == "bc" else make_critic(cfg, num_critics)
+    value = make_value(cfg) if algo_l == "iql" else None
+    return AlgoNetworks(cfg, actor, critic, value)
+
+
+def count_params(params: Any) -> int:
+    return int(sum(x.size for x in jax.tree.leaves(params)))

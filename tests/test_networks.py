@@ -1,0 +1,216 @@
+"""Plain and bilinear (COCOA) networks: block maths, interface, sizes and initialisation."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cocoa_jax import networks as N
+
+KEY = jax.random.PRNGKey(0)
+
+
+def jinit(module, *args, **kw):
+    return module.init(KEY, *args, **kw)
+
+
+def japply(module, params, *args, **kw):
+    return module.apply(params, *args, **kw)
+
+
+def _np_mlp(p, x, hidden, out, ln, eps=N.LN_EPS):
+    """Hand-written reference MLP: Linear→ReLU[→LN] per hidden, Linear[→LN] at the output."""
+    names = sorted([k for k in p if k.startswith("Linear_")], key=lambda s: int(s.split("_")[1]))
+    lns = sorted([k for k in p if k.startswith("LayerNorm_")], key=lambda s: int(s.split("_")[1]))
+
+    def ln_f(x, q):
+        m = x.mean(-1, keepdims=True)
+        v = ((x - m) ** 2).mean(-1, keepdims=True)
+        return (x - m) / np.sqrt(v + eps) * np.asarray(q["scale"]) + np.asarray(q["bias"])
+
+    li = 0
+    for i, _ in enumerate(hidden):
+        q = p[names[i]]
+        x = np.maximum(x @ np.asarray(q["kernel"]) + np.asarray(q["bias"]), 0.0)
+        if ln:
+            x = ln_f(x, p[lns[li]])
+            li += 1
+    q = p[names[len(hidden)]]
+    x = x @ np.asarray(q["kernel"]) + np.asarray(q["bias"])
+    if ln:
+        x = ln_f(x, p[lns[li]])
+    return x
+
+
+def test_bilinear_block_equals_hand_written_einsum():
+    T, d, hidden = 5, 3, (7, 5)
+    blk = N.BilinearBlock(hidden, d, layernorm=True)
+    u = jax.random.normal(jax.random.PRNGKey(1), (4, 6))
+    v = jax.random.normal(jax.random.PRNGKey(2), (4, 6))
+    params = jinit(blk, u, v)
+    # non-trivial LN affine so its placement matters
+    params = jax.tree.map(lambda x: x + 0.1 * jax.random.normal(jax.random.PRNGKey(3), x.shape), params)
+    z = np.asarray(japply(blk, params, u, v))
+    p = params["params"]
+    f = _np_mlp(p["f"], np.asarray(u), hidden, T * d, True).reshape(4, T, d)  # index t·d + k
+    g = _np_mlp(p["g"], np.asarray(v), hidden, T * d, True).reshape(4, T, d)
+    ref = np.einsum("btd,btd->bt", f, g)
+    assert z.shape == (4, T)
+    np.testing.assert_allclose(z, ref, rtol=1e-5, atol=1e-5)
+    # f and g are separate networks
+    assert not np.allclose(np.asarray(p["f"]["Linear_0"]["kernel"]), np.asarray(p["g"]["Linear_0"]["kernel"]))
+
+
+def test_cocoa_critic_feeds_action_to_both_branches_and_delta_to_f():
+    cfg = N.NetConfig(cocoa=True, hidden_dims=(8,), tr_hidden_dims=(6, 5), embedding_dim=2)
+    crit = N.make_critic(cfg)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (3, 4))
+    act = jax.random.normal(jax.random.PRNGKey(2), (3, 2))
+    anc = jax.random.normal(jax.random.PRNGKey(3), (3, 4))
+    params = jinit(crit, obs, act, anc)
+    bil = params["params"]["trunk"]["bilinear"]
+    assert bil["f"]["Linear_0"]["kernel"].shape == (4 + 2, 6)
+    assert bil["g"]["Linear_0"]["kernel"].shape == (4 + 2, 6)
+    assert bil["f"]["Linear_2"]["kernel"].shape == (5, 5 * 2)
+    q = japply(crit, params, obs, act, anc)
+    assert q.shape == (3,)
+    # reproduce by hand: bilinear(concat(obs-anc, a), concat(anc, a)) -> MLP -> head
+    blk = N.BilinearBlock((6, 5), 2)
+    z = japply(blk, {"params": bil}, jnp.concatenate([obs - anc, act], -1), jnp.concatenate([anc, act], -1))
+    h = N.MLP((8,)).apply({"params": params["params"]["trunk"]["mlp"]}, z)
+    head = params["params"]["out"]
+    np.testing.assert_allclose(q, (h @ head["kernel"] + head["bias"])[:, 0], rtol=1e-5, atol=1e-6)
+    # the action matters
+    assert not np.allclose(q, japply(crit, params, obs, act + 1.0, anc))
+
+
+def test_plain_ignores_anchor_and_cocoa_requires_it():
+    plain = N.make_actor(N.NetConfig(hidden_dims=(8, 8)), act_dim=2)
+    obs = jnp.ones((3, 4))
+    p = jinit(plain, obs)
+    a1 = japply(plain, p, obs).mu
+    a2 = japply(plain, p, obs, anchor=jnp.zeros((3, 4)) + 5.0).mu
+    np.testing.assert_array_equal(a1, a2)
+
+    cocoa = N.make_actor(N.NetConfig(cocoa=True, hidden_dims=(8,), tr_hidden_dims=(4,), embedding_dim=2), 2)
+    with pytest.raises(ValueError, match="anchor"):
+        jinit(cocoa, obs)
+    pc = jinit(cocoa, obs, anchor=obs)
+    # anchor changes the output (both delta and anchor branches)
+    assert not np.allclose(japply(cocoa, pc, obs, anchor=obs).mu, japply(cocoa, pc, obs, anchor=obs * 0.5).mu)
+
+
+def test_network_defaults_match_reference_tables():
+    c = N.network_defaults("cql", cocoa=True)
+    assert (c.tr_hidden_dims, c.embedding_dim, c.hidden_dims, c.init) == ((256, 256, 256), 32, (256, 256, 256), "torch")
+    for algo in ("mopo", "mobile", "iql"):
+        c = N.network_defaults(algo, cocoa=True)
+        assert (c.tr_hidden_dims, c.embedding_dim, c.hidden_dims) == ((64, 64), 4, (100, 100))
+        assert c.tr_layernorm and not c.layernorm
+    assert N.network_defaults("iql", True).init == "orthogonal"
+    assert N.network_defaults("cql", False).hidden_dims == (256, 256, 256)
+    assert N.network_defaults("iql", False).hidden_dims == (256, 256)
+    assert N.network_defaults("bc", False).hidden_dims == (256, 256)
+    with pytest.raises(ValueError, match="unknown algo 'td3'"):
+        N.network_defaults("td3", False)
+    with pytest.raises(ValueError, match="no reference COCOA"):
+        N.network_defaults("bc", True)
+    with pytest.raises(ValueError, match="init"):
+        N.NetConfig(init="xavier")
+    with pytest.raises(ValueError, match="actor kind"):
+        N.make_actor(N.NetConfig(), 2, kind="beta")
+
+
+def test_cql_cocoa_critic_sizes():
+    # f: (n+m) → 256 → 256 → 256 → 8192 (LN after every layer), then 256 → 256 → 256 → 256 → 1
+    cfg = N.network_defaults("cql", True)
+    crit = N.make_critic(cfg)
+    obs, act = jnp.zeros((1, 11)), jnp.zeros((1, 3))
+    p = jax.eval_shape(crit.init, KEY, obs, act, obs)["params"]
+    f = p["trunk"]["bilinear"]["f"]
+    assert f["Linear_0"]["kernel"].shape == (14, 256)
+    assert f["Linear_3"]["kernel"].shape == (256, 8192)
+    assert f["LayerNorm_3"]["scale"].shape == (8192,)
+    assert p["trunk"]["mlp"]["Linear_0"]["kernel"].shape == (256, 256)
+    assert len(p["trunk"]["mlp"]) == 3 and p["out"]["kernel"].shape == (256, 1)
+
+
+def test_torch_init_bounds():
+    lin = N.Linear(300, "torch")
+    p = jinit(lin, jnp.zeros((1, 50)))["params"]
+    bound = 1 / math.sqrt(50)
+    for name in ("kernel", "bias"):
+        x = np.asarray(p[name])
+        assert np.abs(x).max() <= bound + 1e-7
+        assert np.abs(x).max() > 0.9 * bound  # uniform fills the range, bias not zero
+        assert abs(x.std() - bound / math.sqrt(3)) < 0.15 * bound
+
+
+def test_iql_orthogonal_init():
+    cfg = N.network_defaults("iql", cocoa=False)
+    actor = N.make_actor(cfg, act_dim=3, kind="gaussian")
+    p = jinit(actor, jnp.zeros((1, 11)))["params"]
+    w = np.asarray(p["trunk"]["mlp"]["Linear_1"]["kernel"])  # 256 x 256
+    np.testing.assert_allclose(w.T @ w, 2.0 * np.eye(256), atol=1e-4)
+    head = np.asarray(p["mu"]["kernel"])  # 256 x 3: orthonormal columns · √2
+    np.testing.assert_allclose(head.T @ head, 2.0 * np.eye(3), atol=1e-4)
+    assert np.all(np.asarray(p["mu"]["bias"]) == 0)
+    np.testing.assert_array_equal(p["log_std"], np.zeros(3))
+
+
+def test_tanh_gaussian_log_prob_and_clamp():
+    dist = N.TanhGaussian(mu=jnp.array([[0.3, -1.0]]), log_std=jnp.array([[-0.5, 0.2]]))
+    a, logp = dist.sample_and_log_prob(jax.random.PRNGKey(4))
+    eps = jax.random.normal(jax.random.PRNGKey(4), (1, 2))
+    u = np.asarray(dist.mu + jnp.exp(dist.log_std) * eps)
+    ref = (-0.5 * eps**2 - dist.log_std - 0.5 * np.log(2 * np.pi)).sum() - np.log(1 - np.tanh(u) ** 2 + 1e-6).sum()
+    np.testing.assert_allclose(a, np.tanh(u), rtol=1e-6)
+    np.testing.assert_allclose(logp, [ref], rtol=1e-5)
+    np.testing.assert_allclose(dist.log_prob(a), logp, rtol=1e-3)  # arctanh fallback
+    np.testing.assert_allclose(dist.mode(), np.tanh(dist.mu), rtol=1e-6)
+    # clamp of log_std in the actor
+    actor = N.make_actor(N.NetConfig(hidden_dims=(4,)), act_dim=2)
+    p = jinit(actor, jnp.zeros((1, 3)))
+    p = jax.tree.map(lambda x: x * 100.0, p)
+    ls = japply(actor, p, jax.random.normal(KEY, (64, 3))).log_std
+    assert float(ls.min()) >= -5.0 and float(ls.max()) <= 2.0
+    assert float(ls.min()) == -5.0 or float(ls.max()) == 2.0
+
+
+def test_gaussian_actor_and_value_and_ensemble():
+    cfg = N.NetConfig(cocoa=True, hidden_dims=(8,), tr_hidden_dims=(4,), embedding_dim=2, init="orthogonal")
+    obs, anc, act = jnp.ones((5, 3)), jnp.zeros((5, 3)), jnp.ones((5, 2)) * 0.5
+    actor = N.make_actor(cfg, 2, kind="gaussian")
+    p = jinit(actor, obs, anchor=anc)
+    dist = japply(actor, p, obs, anchor=anc)
+    assert dist.mean.shape == (5, 2) and np.all(np.abs(dist.mean) <= 1)
+    lp = dist.log_prob(act)
+    np.testing.assert_allclose(lp, (-0.5 * (act - dist.mean) ** 2 - 0.5 * np.log(2 * np.pi)).sum(-1), rtol=1e-5)
+    v = N.make_value(cfg)
+    assert japply(v, jinit(v, obs, anchor=anc), obs, anchor=anc).shape == (5,)
+    ens = N.make_critic(cfg, num_critics=2)
+    pe = jax.jit(ens.init)(KEY, obs, act, anc)  # jit: eager nn.vmap dispatch is slow
+    q = jax.jit(ens.apply)(pe, obs, act, anc)
+    assert q.shape == (2, 5)
+    assert not np.allclose(q[0], q[1])  # members initialised independently
+    # CQL-style repeated actions broadcast over the state batch
+    assert jax.eval_shape(ens.apply, pe, obs, jnp.ones((10, 5, 2)), anc).shape == (2, 10, 5)
+    det = N.make_actor(N.NetConfig(hidden_dims=(4,)), 2, kind="deterministic")
+    assert japply(det, jinit(det, obs), obs).shape == (5, 2)
+
+
+def test_make_networks_per_algo():
+    iql = N.make_networks("iql", act_dim=3, cocoa=True)
+    assert isinstance(iql.actor, N.GaussianActor) and iql.value is not None
+    assert iql.config.init == "orthogonal" and iql.critic.num_critics == 2
+    cql = N.make_networks("cql", act_dim=3, cocoa=False)
+    assert isinstance(cql.actor, N.TanhGaussianActor) and cql.value is None
+    bc = N.make_networks("bc", act_dim=3, cocoa=False)
+    assert isinstance(bc.actor, N.DeterministicActor) and bc.critic is None
+    obs, act = jnp.zeros((4, 5)), jnp.zeros((4, 3))
+    q = japply(cql.critic, jinit(cql.critic, obs, act), obs, act)  # plain ensemble, no anchor
+    assert q.shape == (2, 4)
+    with pytest.raises(ValueError, match="cocoa"):
+        N.make_networks("mopo", 3, cocoa=True, config=N.NetConfig(cocoa=False))
