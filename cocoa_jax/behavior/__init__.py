@@ -1,0 +1,26 @@
+"""Behaviour policies for the D4RL-style datasets: compiled online SAC in MJX and the shipped policies.
+
+* :mod:`cocoa_jax.behavior.sac` — online SAC on vectorised MJX envs (one run per env), writing
+  checkpoints, a training log and the replay buffer's provenance (which checkpoint produced what).
+* :mod:`cocoa_jax.behavior.policy_io` — the compact shipped format (npz in D4RL's ``metadata/policy``
+  naming + a JSON card) and a pure-numpy tanh-Gaussian forward used for collection.
+
+Shipped policies live in ``cocoa_jax/behavior/policies/<env>/``.
+"""
+
+from cocoa_jax.behavior.policy_io import (
+    GENERATOR_VERSION,
+    POLICY_DIR,
+    NumpyPolicy,
+    PolicyCard,
+    PolicyNotShippedError,
+    load_policy,
+    policy_from_flax,
+    save_policy,
+    shipped_policy_bytes,
+)
+
+__all__ = [
+    "GENERATOR_VERSION", "POLICY_DIR", "NumpyPolicy", "PolicyCard", "PolicyNotShippedError", "load_policy",
+    "policy_from_flax", "save_policy", "shipped_policy_bytes",
+]

@@ -1,0 +1,120 @@
+"""Pick and ship the behaviour policies of one SAC run (d4rl.md §1.1, §7).
+
+* Every checkpoint is evaluated in gymnasium's C MuJoCo (the simulator the datasets are collected in),
+  with sampled actions (the collection policy) and with the mean action.
+* expert = the final checkpoint; medium = the checkpoint whose stochastic return is closest to one
+  third of the expert's (D4RL's early-stopping definition; earliest on ties).
+* medium-replay: the run's replay buffer at the medium checkpoint held ``buffer_histogram`` rows per
+  producing checkpoint. The buffer itself is too large to ship, so ``replay_sequence`` checkpoints,
+  evenly spaced over [0, medium), are shipped, each producer's rows are assigned to the nearest
+  shipped checkpoint, and ``replay.json`` records the resulting segments (random warm-up first).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing
+import pathlib
+
+import numpy as np
+
+from cocoa_jax.behavior import policy_io
+from cocoa_jax.behavior.sac import read_log
+from cocoa_jax.data.tasks import normalized_score
+from cocoa_jax.datasets.collect import evaluate_cpu
+
+
+def _eval_one(args):
+    env, path, episodes, seed = args
+    policy = policy_io.NumpyPolicy({k: v for k, v in np.load(path).items()})
+    sto = evaluate_cpu(env, policy, episodes, seed=seed)
+    det = evaluate_cpu(env, policy, max(1, episodes // 2), seed=seed, deterministic=True)
+    return float(sto.mean()), float(sto.std()), float(det.mean())
+
+
+def evaluate_checkpoints(run_dir: str | pathlib.Path, env: str, episodes: int = 10, seed: int = 1000,
+                         workers: int | None = None) -> list[dict]:
+    """C MuJoCo returns of every ``checkpoints/ckpt_XXXX.npz`` of a run, in parallel processes."""
+    paths = sorted((pathlib.Path(run_dir) / "checkpoints").glob("ckpt_*.npz"))
+    if not paths:
+        raise FileNotFoundError(f"{run_dir}/checkpoints: no ckpt_*.npz (did experiments.train_behavior run?)")
+    jobs = [(env, str(p), episodes, seed) for p in paths]
+    workers = workers or min(len(jobs), multiprocessing.cpu_count())
+    if workers > 1:
+        with multiprocessing.get_context("fork").Pool(workers) as pool:
+            results = pool.map(_eval_one, jobs)
+    else:
+        results = [_eval_one(j) for j in jobs]
+    return [{"checkpoint": int(p.stem.split("_")[1]), "return_mean": m, "return_std": s, "deterministic_mean": d}
+            for p, (m, s, d) in zip(paths, results)]
+
+
+def pick_medium(returns: np.ndarray, expert_index: int) -> int:
+    """Index of the checkpoint (before the expert) whose return is closest to a third of the expert's."""
+    target = returns[expert_index] / 3.0
+    return int(np.argmin(np.abs(returns[: expert_index + 1] - target)))  # argmin: earliest on ties
+
+
+def replay_segments(histogram: list[int], medium: int, num_shipped: int) -> tuple[list[int], list[dict]]:
+    """Shipped checkpoint indices and ``replay.json`` segments from the buffer histogram at ``medium``.
+
+    ``histogram[0]`` = random warm-up rows, ``histogram[i + 1]`` = rows produced with checkpoint i.
+    """
+    producers = [i for i in range(medium) if i + 1 < len(histogram) and histogram[i + 1] > 0]
+    shipped = sorted({int(round(x)) for x in np.linspace(0, max(medium - 1, 0), max(1, num_shipped))}) if producers else []
+    segments = [{"policy": "random", "steps": int(histogram[0])}] if histogram[0] else []
+    counts = {s: 0 for s in shipped}
+    for i in producers:
+        nearest = min(shipped, key=lambda s: (abs(s - i), s))
+        counts[nearest] += int(histogram[i + 1])
+    for n, s in enumerate(shipped):
+        if counts[s]:
+            segments.append({"policy": f"replay_{n:02d}", "checkpoint": s, "steps": counts[s]})
+    return shipped, segments
+
+
+def select_and_ship(run_dir: str | pathlib.Path, env: str, *, policy_dir=None, episodes: int = 10,
+                    replay_sequence: int = 8, workers: int | None = None, seed: int = 0) -> dict:
+    """Evaluate, pick expert/medium/replay sequence and write them with cards into ``policy_dir``."""
+    run_dir = pathlib.Path(run_dir)
+    log = {line["checkpoint"]: line for line in read_log(run_dir)}
+    evals = evaluate_checkpoints(run_dir, env, episodes, workers=workers)
+    (run_dir / "cpu_eval.json").write_text(json.dumps(evals, indent=1))
+    returns = np.array([e["return_mean"] for e in evals])
+    expert = len(evals) - 1
+    medium = pick_medium(returns, expert)
+    shipped, segments = replay_segments(log[medium]["buffer_histogram"], medium, replay_sequence)
+
+    root = pathlib.Path(policy_dir) if policy_dir is not None else policy_io.POLICY_DIR
+    env_dir = root / env
+    env_dir.mkdir(parents=True, exist_ok=True)
+    for old in env_dir.glob("*"):
+        old.unlink()  # a new run replaces the whole set, so replay.json never mixes runs
+
+    def ship(index: int, name: str) -> dict:
+        src = run_dir / "checkpoints" / f"ckpt_{index:04d}"
+        policy = policy_io.NumpyPolicy(dict(np.load(f"{src}.npz")))
+        base = policy_io.PolicyCard.from_json(pathlib.Path(f"{src}.json").read_text())
+        e = evals[index]
+        card = dataclasses.replace(
+            base, name=name, eval_return_mean=e["return_mean"], eval_return_std=e["return_std"],
+            eval_episodes=episodes, normalized_score=float(normalized_score(env, e["return_mean"])),
+            deterministic_return_mean=e["deterministic_mean"],
+            notes=f"SAC run {run_dir.name}; checkpoint {index} of {expert}; evaluated in gymnasium C MuJoCo")
+        policy_io.save_policy(policy, card, root)
+        return json.loads(card.to_json())
+
+    cards = {"expert": ship(expert, "expert"), "medium": ship(medium, "medium")}
+    for n, s in enumerate(shipped):
+        cards[f"replay_{n:02d}"] = ship(s, f"replay_{n:02d}")
+    manifest = {
+        "env": env, "iteration_steps": 1000, "medium_checkpoint": medium,
+        "buffer_rows": int(sum(log[medium]["buffer_histogram"])), "segments": segments,
+        "note": "rows the SAC replay buffer held at the medium checkpoint, per producing checkpoint, "
+                "assigned to the nearest shipped checkpoint (see DATASETS.md)",
+    }
+    (env_dir / "replay.json").write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+    total = policy_io.shipped_policy_bytes(root)
+    return {"expert": cards["expert"], "medium": cards["medium"], "replay": manifest, "shipped_bytes": total,
+            "within_limit": total < policy_io.MAX_SHIPPED_BYTES}

@@ -1,0 +1,277 @@
+"""Collect D4RL-style data in gymnasium's C MuJoCo (the reference simulator), batched over envs.
+
+D4RL's rules (d4rl.md §1.1, collect_data.py / convert_buffer.py / stitch_dataset.py):
+
+* Actions are **sampled** from the tanh-Gaussian policy (or uniform in [-1, 1] for ``random``, with
+  the constant log-prob ``-act_dim * log 2``); ``infos/action_log_probs`` holds their log-prob.
+* ``infos/qpos`` / ``infos/qvel`` are the state **before** the step, i.e. the state that produced
+  ``observations[t]``.
+* ``timeouts[t]`` is True at the 1000th step of an episode (``terminals`` is then False even if the
+  env also terminated); otherwise ``terminals[t]`` = the env's own termination.
+* Episode mode (random/medium/expert): only complete episodes are appended, then the arrays are cut
+  to exactly N rows, so the last episode is usually incomplete.
+* Budget mode (medium-replay regeneration): each "iteration" has a step budget (rlkit collects 1000
+  steps per epoch); an episode cut by the budget ends with ``timeouts=True``, as in D4RL's replay sets.
+
+Determinism: every unit (an episode, or a budgeted iteration) draws its reset seeds and action noise
+from its own ``SeedSequence([seed, stream, unit])``, and units are concatenated in index order, so
+the output does not depend on which env ran which unit. The same command on one machine gives the
+same bytes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable, Sequence
+
+import numpy as np
+
+from cocoa_jax.behavior.policy_io import NumpyPolicy
+from cocoa_jax.data.tasks import get_env_spec
+
+GYM_IDS = {"halfcheetah": "HalfCheetah", "hopper": "Hopper", "walker2d": "Walker2d"}
+RANDOM = None  # the "policy" of uniform actions
+KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations",
+        "qpos", "qvel", "action_log_probs")
+
+
+@dataclasses.dataclass(frozen=True)
+class CollectConfig:
+    """How to collect; everything that changes the bytes is here (and in the policy weights)."""
+
+    env: str  # "halfcheetah" | "hopper" | "walker2d"
+    version: str = "v4"  # gymnasium env version: v4 = gym v2 math (D4RL's)
+    seed: int = 0
+    stream: int = 0  # separates the random streams of different datasets of one env
+    num_envs: int = 16  # C envs stepped together (the policy forward is batched over them)
+    max_episode_steps: int = 1000  # D4RL's max_path
+
+
+def make_cpu_env(env: str, version: str = "v4"):
+    """gymnasium's C MuJoCo env, unwrapped: we apply D4RL's time limit and clipping ourselves."""
+    import gymnasium as gym  # lazy: only the CPU collection path needs it
+    import warnings
+
+    if env not in GYM_IDS:
+        raise ValueError(f"unknown env {env!r}: expected one of {sorted(GYM_IDS)}")
+    with warnings.catch_warnings():  # v4 is "out of date" for gymnasium, but it is D4RL's math
+        warnings.simplefilter("ignore")
+        return gym.make(f"{GYM_IDS[env]}-{version}").unwrapped
+
+
+def get_obs(env, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
+    """The observation the C env returns at state (qpos, qvel) (gymnasium ``set_state`` + ``_get_obs``)."""
+    env.set_state(np.asarray(qpos, np.float64), np.asarray(qvel, np.float64))
+    return env._get_obs()
+
+
+@dataclasses.dataclass
+class _Unit:
+    index: int
+    policy: int | None  # index into the policies list; None = uniform random
+    budget: int | None  # None: one episode; else exactly this many steps (budget mode)
+    rng: np.random.Generator
+    rows: dict[str, list]
+    steps: int = 0  # steps taken in this unit
+    t: int = 0  # steps in the current episode
+
+    def __len__(self) -> int:
+        return self.steps
+
+
+def _unit_rng(cfg: CollectConfig, index: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([cfg.seed, cfg.stream, index]))
+
+
+def _reset(env, unit: _Unit) -> np.ndarray:
+    obs, _ = env.reset(seed=int(unit.rng.integers(2**31 - 1)))
+    unit.t = 0
+    return obs
+
+
+def _actions(policies: Sequence[NumpyPolicy | None], units: list[_Unit], obs: np.ndarray, act_dim: int):
+    """Sampled actions (float32, as stored) and log-probs for one step of every active env."""
+    actions = np.empty((len(units), act_dim), np.float64)
+    logp = np.empty(len(units), np.float64)
+    # Noise first, env by env from each unit's own stream, so it does not depend on batching.
+    noise = np.stack([
+        u.rng.uniform(-1.0, 1.0, act_dim) if policies[u.policy] is RANDOM else u.rng.standard_normal(act_dim)
+        for u in units
+    ])
+    for p_idx in sorted({u.policy for u in units}, key=lambda x: -1 if x is None else x):
+        rows = [i for i, u in enumerate(units) if u.policy == p_idx]
+        policy = policies[p_idx]
+        if policy is RANDOM:
+            actions[rows] = noise[rows]
+            logp[rows] = -act_dim * math.log(2.0)  # log(1 / vol([-1, 1]^d))
+        else:
+            a, lp = policy.sample(obs[rows], noise[rows])
+            actions[rows], logp[rows] = a, lp
+    # Store float32 and step with exactly the stored action, so the file replays.
+    return np.clip(actions, -1.0, 1.0).astype(np.float32), logp
+
+
+def collect(
+    cfg: CollectConfig,
+    policies: Sequence[NumpyPolicy | None],
+    *,
+    num_transitions: int | None = None,
+    budgets: Sequence[tuple[int, int]] | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> dict[str, np.ndarray]:
+    """Collect in gymnasium's C MuJoCo.
+
+    Exactly one of:
+      num_transitions: episode mode with ``policies[0]``: whole episodes, cut to exactly N rows.
+      budgets: budget mode, a list of ``(policy index, steps)`` iterations, concatenated in order.
+
+    ``policies`` entries are :class:`NumpyPolicy` or ``None`` (uniform random actions).
+    ``progress(n)`` is called with the number of new rows kept so far (for a progress bar).
+    Returns flat arrays with keys :data:`KEYS` (float32, bool for terminals/timeouts).
+    """
+    if (num_transitions is None) == (budgets is None):
+        raise ValueError("collect: pass exactly one of num_transitions= (episode mode) or budgets= (budget mode)")
+    spec = get_env_spec(cfg.env)
+    act_dim = spec.act_dim
+    if num_transitions is not None and num_transitions < 1:
+        raise ValueError(f"collect: num_transitions must be >= 1, got {num_transitions}")
+    if budgets is not None and any(b < 1 for _, b in budgets):
+        raise ValueError("collect: every budget must be >= 1 step")
+    for p in policies:
+        if p is not None and (p.obs_dim != spec.obs_dim or p.act_dim != act_dim):
+            raise ValueError(f"collect: policy has obs/act dims ({p.obs_dim}, {p.act_dim}); env {cfg.env!r} "
+                             f"needs ({spec.obs_dim}, {act_dim})")
+
+    num_units = None if budgets is None else len(budgets)
+    envs = [make_cpu_env(cfg.env, cfg.version) for _ in range(cfg.num_envs)]
+    next_unit = 0
+    done_units: dict[int, _Unit] = {}
+    kept = 0  # rows in the contiguous prefix of finished units
+    prefix = 0  # first unit index not yet finished-and-counted
+
+    def new_unit() -> _Unit | None:
+        nonlocal next_unit
+        if num_units is not None and next_unit >= num_units:
+            return None
+        i = next_unit
+        next_unit += 1
+        policy, budget = (0, None) if budgets is None else budgets[i]
+        return _Unit(i, policy, budget, _unit_rng(cfg, i), {k: [] for k in KEYS})
+
+    active: list[tuple[int, _Unit]] = []
+    obs = {}
+    for e in range(cfg.num_envs):
+        u = new_unit()
+        if u is None:
+            break
+        active.append((e, u))
+        obs[e] = _reset(envs[e], u)
+
+    def enough() -> bool:
+        return budgets is None and kept >= num_transitions
+
+    while active and not enough():
+        units = [u for _, u in active]
+        batch_obs = np.stack([obs[e] for e, _ in active])
+        actions, logp = _actions(policies, units, batch_obs, act_dim)
+        still: list[tuple[int, _Unit]] = []
+        for j, (e, u) in enumerate(active):
+            env = envs[e]
+            qpos, qvel = env.data.qpos.copy(), env.data.qvel.copy()
+            o2, r, term, _, _ = env.step(actions[j].astype(np.float64))
+            u.t += 1
+            u.steps += 1
+            timeout = u.t == cfg.max_episode_steps
+            terminal = bool(term) and not timeout
+            budget_out = u.budget is not None and u.steps == u.budget
+            if budget_out and not terminal:
+                timeout = True  # D4RL replay sets: an iteration's cut-off episode "timed out"
+            for k, v in (("observations", obs[e]), ("actions", actions[j]), ("rewards", r),
+                         ("terminals", terminal), ("timeouts", timeout), ("next_observations", o2),
+                         ("qpos", qpos), ("qvel", qvel), ("action_log_probs", logp[j])):
+                u.rows[k].append(v)
+            episode_over = terminal or timeout
+            unit_over = budget_out or (u.budget is None and episode_over)
+            if not unit_over:
+                obs[e] = _reset(env, u) if episode_over else o2
+                still.append((e, u))
+                continue
+            done_units[u.index] = u
+            while prefix in done_units:
+                kept += len(done_units[prefix])
+                if progress is not None:
+                    progress(len(done_units[prefix]))
+                prefix += 1
+            nu = new_unit()
+            if nu is not None and not enough():
+                obs[e] = _reset(env, nu)
+                still.append((e, nu))
+        active = still
+
+    for env in envs:
+        env.close()
+    order = [done_units[i] for i in range(prefix)]
+    out = {}
+    for k in KEYS:
+        rows = [np.asarray(v) for u in order for v in u.rows[k]]
+        dtype = bool if k in ("terminals", "timeouts") else np.float32
+        out[k] = np.asarray(rows, dtype=dtype).reshape(len(rows), *np.shape(rows[0]))
+    if num_transitions is not None:
+        out = {k: v[:num_transitions] for k, v in out.items()}
+    return out
+
+
+def stitch(first: dict[str, np.ndarray], second: dict[str, np.ndarray], max_size: int = 2_000_000) -> dict[str, np.ndarray]:
+    """D4RL's stitch_dataset.py: cut ``first`` after its last terminal/timeout, append ``second``, cap."""
+    ends = np.flatnonzero(first["terminals"] | first["timeouts"])
+    n1 = int(ends[-1]) + 1 if len(ends) else 0
+    return {k: np.concatenate([first[k][:n1], second[k]])[:max_size] for k in first}
+
+
+def to_d4rl_layout(arrays: dict[str, np.ndarray]) -> dict:
+    """Flat arrays from :func:`collect` -> the mapping :func:`cocoa_jax.data.write_d4rl_hdf5` takes."""
+    info_keys = ("qpos", "qvel", "action_log_probs")
+    data = {k: v for k, v in arrays.items() if k not in info_keys}
+    data["infos"] = {k: arrays[k] for k in info_keys}
+    return data
+
+
+def from_raw(raw) -> dict[str, np.ndarray]:
+    """A loaded :class:`cocoa_jax.data.RawDataset` back to :func:`collect`'s flat arrays."""
+    out = {"observations": raw.observations, "actions": raw.actions, "rewards": raw.rewards,
+           "terminals": raw.terminals, "timeouts": raw.timeouts, "next_observations": raw.next_observations}
+    out.update({k: raw.infos[k] for k in ("qpos", "qvel", "action_log_probs")})
+    return out
+
+
+def evaluate_cpu(env: str, policy: NumpyPolicy | None, episodes: int = 10, *, seed: int = 0,
+                 deterministic: bool = False, version: str = "v4", max_episode_steps: int = 1000) -> np.ndarray:
+    """Undiscounted returns of ``episodes`` episodes in C MuJoCo (sampled actions unless deterministic),
+    all episodes stepped together. ``policy=None``: uniform random actions (D4RL's REF_MIN recipe)."""
+    spec = get_env_spec(env)
+    sims = [make_cpu_env(env, version) for _ in range(episodes)]
+    rngs = [np.random.default_rng(np.random.SeedSequence([seed, 99, e])) for e in range(episodes)]
+    obs = np.stack([s.reset(seed=int(r.integers(2**31 - 1)))[0] for s, r in zip(sims, rngs)])
+    returns = np.zeros(episodes)
+    alive = np.ones(episodes, bool)
+    for _ in range(max_episode_steps):
+        idx = np.flatnonzero(alive)
+        if not len(idx):
+            break
+        if policy is None:
+            act = np.stack([rngs[i].uniform(-1.0, 1.0, spec.act_dim) for i in idx])
+        elif deterministic:
+            act = policy.mode(obs[idx])
+        else:
+            act = policy.sample(obs[idx], np.stack([rngs[i].standard_normal(spec.act_dim) for i in idx]))[0]
+        act = np.clip(act, -1.0, 1.0).astype(np.float32)
+        for j, i in enumerate(idx):
+            o2, r, term, _, _ = sims[i].step(act[j].astype(np.float64))
+            returns[i] += r
+            obs[i] = o2
+            if term:
+                alive[i] = False
+    for s in sims:
+        s.close()
+    return returns

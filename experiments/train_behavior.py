@@ -1,0 +1,68 @@
+"""Train one behaviour policy run (online SAC in MJX) and optionally ship expert/medium/replay policies.
+
+  python -m experiments.train_behavior --env=hopper --out=runs/behavior/hopper --ship
+
+Writes <out>/{config.json, train_log.jsonl, checkpoints/ckpt_XXXX.{npz,json}}; with --ship, also
+evaluates every checkpoint in C MuJoCo and writes cocoa_jax/behavior/policies/<env>/ (see DATASETS.md).
+--ship_only re-runs the selection on an existing run directory.
+"""
+
+import dataclasses
+import json
+import logging
+import time
+
+from absl import app, flags
+
+FLAGS = flags.FLAGS
+flags.DEFINE_enum("env", "hopper", ["halfcheetah", "hopper", "walker2d"], "env to train on")
+flags.DEFINE_string("out", None, "run directory (default runs/behavior/<env>)")
+flags.DEFINE_integer("seed", 0, "SAC seed")
+flags.DEFINE_integer("total_steps", 1_000_000, "env steps over all envs")
+flags.DEFINE_integer("num_envs", 64, "vectorised MJX envs")
+flags.DEFINE_integer("updates_per_step", None, "SAC updates per vector env step (default: num_envs, i.e. UTD 1)")
+flags.DEFINE_integer("random_steps", 10_240, "uniform-random warm-up env steps")
+flags.DEFINE_integer("checkpoint_every", 10_240, "env steps between checkpoints")
+flags.DEFINE_integer("buffer_size", 1_000_000, "replay capacity")
+flags.DEFINE_integer("solver_iterations", None, "MJX solver iterations for training (default: the XML's)")
+flags.DEFINE_integer("ls_iterations", None, "MJX line-search iterations for training (default: the XML's)")
+flags.DEFINE_integer("eval_episodes", 0, "in-training MJX eval episodes (0: off)")
+flags.DEFINE_integer("eval_every", 10, "checkpoints between in-training MJX evaluations")
+flags.DEFINE_bool("ship", False, "after training, evaluate in C MuJoCo and ship expert/medium/replay policies")
+flags.DEFINE_bool("ship_only", False, "skip training; select and ship from an existing --out")
+flags.DEFINE_integer("ship_episodes", 10, "C MuJoCo evaluation episodes per checkpoint")
+flags.DEFINE_integer("replay_sequence", 8, "checkpoints shipped for medium-replay regeneration")
+flags.DEFINE_string("policy_dir", None, "where to ship (default cocoa_jax/behavior/policies)")
+
+
+def main(_):
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    from cocoa_jax.behavior import sac, select
+
+    out = FLAGS.out or f"runs/behavior/{FLAGS.env}"
+    if not FLAGS.ship_only:
+        cfg = sac.SACConfig(
+            env=FLAGS.env, seed=FLAGS.seed, total_steps=FLAGS.total_steps, num_envs=FLAGS.num_envs,
+            updates_per_step=FLAGS.updates_per_step or FLAGS.num_envs, random_steps=FLAGS.random_steps,
+            checkpoint_every=FLAGS.checkpoint_every, buffer_size=FLAGS.buffer_size,
+            solver_iterations=FLAGS.solver_iterations, ls_iterations=FLAGS.ls_iterations,
+            eval_episodes=FLAGS.eval_episodes, eval_every=FLAGS.eval_every)
+        logging.info("SAC config: %s", json.dumps(dataclasses.asdict(cfg)))
+        t0 = time.time()
+
+        def log_fn(line):
+            keys = ("checkpoint", "env_step", "wall_s", "train_return", "eval_stochastic_mean", "critic_loss", "alpha")
+            logging.info(" ".join(f"{k}={line[k]:.4g}" if isinstance(line[k], float) else f"{k}={line[k]}"
+                                  for k in keys if k in line))
+
+        sac.train(cfg, out, log_fn)
+        logging.info("%s: training wall-clock %.1f s (compile included)", FLAGS.env, time.time() - t0)
+    if FLAGS.ship or FLAGS.ship_only:
+        t0 = time.time()
+        result = select.select_and_ship(out, FLAGS.env, policy_dir=FLAGS.policy_dir, episodes=FLAGS.ship_episodes,
+                                        replay_sequence=FLAGS.replay_sequence)
+        logging.info("shipped in %.1f s: %s", time.time() - t0, json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    app.run(main)

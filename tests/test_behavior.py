@@ -1,0 +1,150 @@
+"""Online SAC pieces against hand-derived answers: ring buffer, bootstrap masks, a tiny run, policy export."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+
+from cocoa_jax import networks
+from cocoa_jax.behavior import policy_io, sac, select
+
+
+@struct.dataclass
+class ToyState:
+    obs: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array
+    steps: jax.Array
+
+
+class ToyEnv:
+    """1-D point: x' = x + 0.3 a, reward -|x'|; terminates when |x'| > 2, truncates at max steps."""
+
+    obs_dim, action_size = 2, 1
+
+    def __init__(self, max_episode_steps=10):
+        self.max_episode_steps = max_episode_steps
+
+    def _state(self, x, reward, terminated, steps):
+        truncated = steps >= self.max_episode_steps
+        return ToyState(jnp.stack([x, jnp.float32(1.0)]), jnp.float32(reward), terminated | truncated,
+                        terminated, truncated, steps)
+
+    def reset(self, key):
+        return self._state(jax.random.uniform(key, (), minval=-1.0, maxval=1.0), 0.0, jnp.bool_(False), jnp.int32(0))
+
+    def step(self, s, a):
+        x = s.obs[0] + 0.3 * a[0]
+        return self._state(x, -jnp.abs(x), jnp.abs(x) > 2.0, s.steps + 1)
+
+
+def test_ring_buffer_wraps_and_overwrites_oldest():
+    buf = sac.buffer_init(5, 1, 1)
+    for start in (0, 3, 6):  # pushes of 3 rows: 0-2, 3-5, 6-8
+        rows = {"obs": jnp.arange(start, start + 3.0)[:, None], "action": jnp.zeros((3, 1)),
+                "reward": jnp.arange(start, start + 3.0), "next_obs": jnp.zeros((3, 1)), "mask": jnp.ones(3),
+                "policy_id": jnp.full(3, start, jnp.int32)}
+        buf = sac.buffer_push(buf, rows)
+    # 9 rows into capacity 5: rows 4..8 remain; 5,6,7,8 overwrote positions 0..3, position 4 holds row 4.
+    np.testing.assert_array_equal(np.asarray(buf.reward), [5, 6, 7, 8, 4])
+    assert int(buf.ptr) == 9 % 5 and int(buf.size) == 5
+    np.testing.assert_array_equal(sac.buffer_histogram(buf, 7)[[1 + 3, 1 + 6]], [2, 3])  # ids 3: rows 4,5; 6: 6-8
+    batch = sac.buffer_sample(buf, jax.random.key(0), 64)
+    assert set(np.asarray(batch["reward"]).tolist()) <= {4.0, 5.0, 6.0, 7.0, 8.0}
+
+
+def test_bootstrap_mask_truncation_vs_termination():
+    env = ToyEnv(max_episode_steps=3)
+    s = env.reset(jax.random.key(0)).replace(obs=jnp.array([1.9, 1.0]))
+    nxt, trans, done, _ = sac.env_step(env, s, jnp.array([1.0]), jax.random.key(1))  # x=2.2: terminated
+    assert bool(done) and float(trans["mask"]) == 0.0
+    assert int(nxt.steps) == 0  # auto-reset
+    np.testing.assert_allclose(trans["next_obs"], [2.2, 1.0], rtol=1e-6)  # the true final obs, not the reset one
+    s = env.reset(jax.random.key(0)).replace(obs=jnp.array([0.0, 1.0]), steps=jnp.int32(2))
+    nxt, trans, done, _ = sac.env_step(env, s, jnp.array([0.0]), jax.random.key(1))  # step 3 = time limit
+    assert bool(done) and float(trans["mask"]) == 1.0  # bootstrap through truncation
+    assert int(nxt.steps) == 0
+
+
+def _tiny_cfg(**kw):
+    base = dict(env="hopper", num_envs=4, updates_per_step=4, random_steps=256, checkpoint_every=128,
+                total_steps=256 + 6 * 128, buffer_size=2048, batch_size=64, hidden_dims=(32, 32),
+                max_episode_steps=10, eval_episodes=4, eval_every=3)
+    return sac.SACConfig(**(base | kw))
+
+
+def test_tiny_sac_run_learns_checkpoints_and_provenance(tmp_path):
+    cfg = _tiny_cfg(total_steps=256 + 12 * 128, updates_per_step=8, eval_episodes=16, eval_every=6)
+    lines = []
+    last = sac.train(cfg, tmp_path, lines.append, env=ToyEnv(10))
+    assert [l["checkpoint"] for l in lines] == list(range(13))
+    for l in lines[1:]:
+        for k in ("critic_loss", "actor_loss", "alpha", "q"):
+            assert np.isfinite(l[k]), (k, l)
+    assert all("eval_stochastic_mean" in lines[i] for i in (0, 6, 12)) and "eval_stochastic_mean" not in lines[1]
+    # provenance: 256 random rows, then 128 per chunk tagged with the checkpoint that started the chunk
+    assert last["buffer_histogram"] == [256] + [128] * 12 + [0]
+    assert sac.read_log(tmp_path)[-1]["env_step"] == cfg.random_steps + 12 * cfg.checkpoint_every
+    p = policy_io.NumpyPolicy(dict(np.load(tmp_path / "checkpoints" / "ckpt_0012.npz")))
+    assert p.obs_dim == 2 and p.act_dim == 1
+    card = json.loads((tmp_path / "checkpoints" / "ckpt_0012.json").read_text())
+    assert card["training_step"] == last["env_step"] and card["checkpoint_index"] == 12
+    # it learns: random actions drift away from 0 (return about -5..-8); a learnt policy walks to x=0.
+    assert lines[-1]["eval_deterministic_mean"] > lines[0]["eval_deterministic_mean"] + 1.0, (lines[0], lines[-1])
+    assert lines[-1]["eval_deterministic_mean"] > -3.0
+
+
+def test_numpy_policy_matches_networks_tanh_gaussian():
+    actor = networks.make_actor(networks.NetConfig(hidden_dims=(16, 16)), 3)
+    params = actor.init(jax.random.key(0), jnp.zeros((1, 11)))
+    obs = np.random.default_rng(0).normal(size=(5, 11)).astype(np.float32)
+    dist = actor.apply(params, jnp.asarray(obs))
+    policy = policy_io.policy_from_flax(params)
+    assert policy.weights["fc0.weight"].shape == (16, 11)  # D4RL (out, in)
+    mu, log_std = policy.dist(obs)
+    np.testing.assert_allclose(mu, dist.mu, atol=1e-5)
+    np.testing.assert_allclose(log_std, dist.log_std, atol=1e-5)
+    eps = np.asarray(jax.random.normal(jax.random.key(3), mu.shape))
+    a, logp = policy.sample(obs, eps)
+    u = dist.mu + jnp.exp(dist.log_std) * eps
+    a_ref = jnp.tanh(u)
+    np.testing.assert_allclose(a, a_ref, atol=1e-5)
+    np.testing.assert_allclose(logp, dist._log_prob_pre_tanh(u, a_ref), atol=1e-3)
+    meta = policy.d4rl_metadata()
+    assert meta["output_distribution"] == "tanh_gaussian" and set(meta["last_fc_log_std"]) == {"weight", "bias"}
+
+
+def test_policy_roundtrip_card_and_missing_policy_error(tmp_path):
+    actor = networks.make_actor(networks.NetConfig(hidden_dims=(8, 8)), 3)
+    policy = policy_io.policy_from_flax(actor.init(jax.random.key(0), jnp.zeros((1, 11))))
+    card = policy_io.PolicyCard(env="hopper", name="medium", training_step=123, eval_return_mean=1000.0)
+    policy_io.save_policy(policy, card, tmp_path)
+    loaded, card2 = policy_io.load_policy("hopper", "medium", tmp_path)
+    assert card2.to_json() == card.to_json() and loaded.sha256() == policy.sha256()
+    with pytest.raises(policy_io.PolicyNotShippedError, match="experiments.train_behavior --env=hopper"):
+        policy_io.load_policy("hopper", "expert", tmp_path)
+    assert policy_io.shipped_policy_bytes() < policy_io.MAX_SHIPPED_BYTES
+
+
+def test_pick_medium_and_replay_segments_by_hand():
+    returns = np.array([0.0, 300.0, 850.0, 1100.0, 2000.0, 3000.0])
+    assert select.pick_medium(returns, 5) == 3  # |1100 - 1000| < |850 - 1000|
+    assert select.pick_medium(np.array([0.0, 900.0, 1100.0, 3000.0]), 3) == 1  # tie: the earlier one
+    # buffer at medium=4: 100 random rows, ckpts 0..3 produced 10, 20, 30, 40 rows
+    shipped, segs = select.replay_segments([100, 10, 20, 30, 40, 0, 0], medium=4, num_shipped=2)
+    assert shipped == [0, 3]
+    # ckpt 0 -> 0, 1 -> 0 (nearest), 2 -> 3, 3 -> 3
+    assert segs == [{"policy": "random", "steps": 100}, {"policy": "replay_00", "checkpoint": 0, "steps": 30},
+                    {"policy": "replay_01", "checkpoint": 3, "steps": 70}]
+
+
+@pytest.mark.slow
+def test_tiny_sac_on_mjx_halfcheetah(tmp_path):
+    cfg = _tiny_cfg(env="halfcheetah", total_steps=256 + 2 * 128, max_episode_steps=20, eval_episodes=2)
+    last = sac.train(cfg, tmp_path)
+    assert np.isfinite(last["critic_loss"]) and last["buffer_histogram"][:3] == [256, 128, 128]
