@@ -1,0 +1,32 @@
+"""Faithful MJX locomotion envs (HalfCheetah, Hopper, Walker2d; gym v2/gymnasium v4 or v5 semantics).
+
+Entry points: ``make(name, version=None, **EnvConfig overrides) -> Env`` (pure ``reset(key)`` /
+``step(state, action)`` on one env; vmap for batches), ``termination_fn(env_name)`` for model
+rollouts, and ``make_cpu`` / ``cpu.evaluate_cpu`` for gymnasium's C envs.
+"""
+
+from cocoa_jax.envs.locomotion import (
+    GYM_IDS,
+    VERSIONS,
+    Env,
+    EnvConfig,
+    EnvParams,
+    State,
+    load_mj_model,
+    make,
+    make_from_config,
+)
+from cocoa_jax.envs.termination import ENV_NAMES, is_healthy_from_obs, is_healthy_from_state, termination_fn
+
+
+def make_cpu(name: str, version: str | None = None, **kwargs):
+    """gymnasium's C MuJoCo env with the same semantics (see ``cocoa_jax.envs.cpu``)."""
+    from cocoa_jax.envs import cpu  # lazy: imports gymnasium
+
+    return cpu.make_cpu(name, version, **kwargs)
+
+
+__all__ = [
+    "ENV_NAMES", "GYM_IDS", "VERSIONS", "Env", "EnvConfig", "EnvParams", "State", "is_healthy_from_obs",
+    "is_healthy_from_state", "load_mj_model", "make", "make_cpu", "make_from_config", "termination_fn",
+]

@@ -1,0 +1,149 @@
+"""CPU path: gymnasium's C MuJoCo envs with the same semantics and policy interface.
+
+``make_cpu("hopper")`` is ``gymnasium.make("Hopper-v4")`` (1000-step TimeLimit) behind a small
+wrapper that validates actions (width, finiteness: a ``ValueError`` on the host, before MuJoCo
+sees it) and, for v4, clips them to [-1, 1] like D4RL's ``NormalizedBoxEnv``.
+
+``evaluate_cpu`` runs the same ``policy_apply(params, obs, key)`` as ``evaluation.evaluate`` on
+``N x E`` C envs spread over worker processes (one chunk of envs per process, stepped in lock-step;
+the policy runs batched in jax in the parent). Reset noise comes from gymnasium's own RNG seeded
+from ``key``, so episodes are statistically, not bitwise, the same as the MJX ones.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import os
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cocoa_jax.data.tasks import normalized_score
+from cocoa_jax.envs.locomotion import GYM_IDS, parse_env_name
+
+try:  # gymnasium wrapper base class; gymnasium is a hard dependency of this module
+    import gymnasium
+except ImportError as e:  # pragma: no cover
+    raise ImportError("cocoa_jax.envs.cpu needs gymnasium[mujoco] (gymnasium, mujoco, imageio)") from e
+
+
+class CheckedAction(gymnasium.ActionWrapper):
+    """Raise on wrong-width or non-finite actions; optionally clip to the action bounds."""
+
+    def __init__(self, env, clip: bool):
+        super().__init__(env)
+        self._clip = clip
+        self._shape = env.action_space.shape
+
+    def action(self, action):
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != self._shape:
+            raise ValueError(f"{self.env.spec.id}: action must have shape {self._shape}, got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{self.env.spec.id}: action has non-finite entries: {a}")
+        if self._clip:
+            a = np.clip(a, self.action_space.low, self.action_space.high)
+        return a
+
+
+def gym_id(name: str, version: str | None = None) -> str:
+    name, version = parse_env_name(name, version)
+    return f"{GYM_IDS[name]}-{version}"
+
+
+def make_cpu(name: str, version: str | None = None, *, max_episode_steps: int = 1000,
+             clip_actions: bool | None = None, terminate_when_unhealthy: bool = True):
+    """gymnasium's C env (``HalfCheetah/Hopper/Walker2d-v4/-v5``), checked and (v4) clipped."""
+    name, version = parse_env_name(name, version)
+    kwargs = {} if name == "halfcheetah" else {"terminate_when_unhealthy": terminate_when_unhealthy}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # v4 is "out of date" for gymnasium; it is D4RL's math
+        env = gymnasium.make(f"{GYM_IDS[name]}-{version}", max_episode_steps=max_episode_steps, **kwargs)
+    clip = (version == "v4") if clip_actions is None else clip_actions
+    return CheckedAction(env, clip)
+
+
+# --- multi-process evaluation ---
+def _worker(conn, name, version, seeds, max_steps, terminate):
+    envs = [make_cpu(name, version, max_episode_steps=max_steps, terminate_when_unhealthy=terminate) for _ in seeds]
+    obs = np.stack([e.reset(seed=int(s))[0] for e, s in zip(envs, seeds)])
+    alive = np.ones(len(envs), bool)
+    conn.send(obs)
+    while True:
+        actions = conn.recv()
+        if actions is None:
+            break
+        rew = np.zeros(len(envs))
+        done = ~alive
+        for i, e in enumerate(envs):
+            if alive[i]:  # finished envs stay put (no autoreset)
+                o, r, term, trunc, _ = e.step(actions[i])
+                obs[i], rew[i], done[i] = o, r, term or trunc
+        alive &= ~done
+        conn.send((obs, rew, done))
+    conn.close()
+
+
+def evaluate_cpu(name: str, policy_apply, params, key: jax.Array, num_episodes: int,
+                 max_steps: int = 1000, *, version: str | None = None, batch_ndim: int = 1,
+                 deterministic: bool = True, num_workers: int | None = None,
+                 terminate_when_unhealthy: bool = True) -> dict:
+    """Same contract as ``evaluation.evaluate`` on gymnasium's C envs; returns numpy arrays
+    ``returns``, ``lengths``, ``scores`` of shape ``[*lead, E]``."""
+    from cocoa_jax.evaluation import _flatten_lead  # shared params handling
+
+    name, version = parse_env_name(name, version)
+    flat, lead = _flatten_lead(params, batch_ndim)
+    n, e = math.prod(lead), num_episodes
+    total = n * e
+    num_workers = min(num_workers or os.cpu_count() or 1, total)
+    seeds = np.asarray(jax.random.randint(key, (total,), 0, 2**31 - 1))
+    chunks = np.array_split(np.arange(total), num_workers)
+
+    @jax.jit
+    def act(obs, t):  # obs [N, E, obs_dim] -> [N, E, act_dim]
+        if deterministic:
+            return jax.vmap(lambda p, o: jax.vmap(lambda oo: policy_apply(p, oo, None))(o))(flat, obs)
+        keys = jax.random.split(jax.random.fold_in(key, t), (n, e))
+        return jax.vmap(lambda p, o, k: jax.vmap(lambda oo, kk: policy_apply(p, oo, kk))(o, k))(flat, obs, keys)
+
+    ctx = mp.get_context("spawn")  # fork after jax initialised is unsafe
+    pipes, procs = [], []
+    for c in chunks:
+        parent, child = ctx.Pipe()
+        p = ctx.Process(target=_worker, args=(child, name, version, seeds[c], max_steps, terminate_when_unhealthy), daemon=True)
+        p.start()
+        pipes.append(parent)
+        procs.append(p)
+    try:
+        obs = np.concatenate([p.recv() for p in pipes])
+        ret, length, alive = np.zeros(total), np.zeros(total, np.int32), np.ones(total, bool)
+        for t in range(max_steps):
+            a = np.asarray(act(jnp.asarray(obs.reshape(n, e, -1), jnp.float32), t)).reshape(total, -1)
+            if not np.all(np.isfinite(a[alive])):
+                raise ValueError(f"evaluate_cpu({name}): policy produced non-finite actions")
+            for p, c in zip(pipes, chunks):
+                p.send(a[c])
+            outs = [p.recv() for p in pipes]
+            obs = np.concatenate([o[0] for o in outs])
+            rew = np.concatenate([o[1] for o in outs])
+            done = np.concatenate([o[2] for o in outs])
+            ret += np.where(alive, rew, 0.0)
+            length += alive
+            alive &= ~done
+            if not alive.any():
+                break
+    finally:
+        for p in pipes:
+            try:
+                p.send(None)
+            except (BrokenPipeError, OSError):
+                pass
+        for p in procs:
+            p.join(timeout=10)
+    shape = lead + (e,)
+    ret = ret.reshape(shape)
+    return {"returns": ret, "lengths": length.reshape(shape), "scores": np.asarray(normalized_score(name, ret))}
