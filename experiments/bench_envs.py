@@ -168,6 +168,8 @@ def main(argv):
             print(f"{name:12s} CPU      eval same work on {row['workers']} procs: {row['eval_s']:.2f} s; mean return "
                   f"{row['mean_return']:.1f} ± {row['sem_return']:.1f}", flush=True)
         results["envs"][name] = res
+        with open(FLAGS.out, "w") as f:  # after every env, so a run cut short keeps what it measured
+            json.dump(results, f, indent=2)
 
     print("\n| env | solver | " + " | ".join(f"steps/s @{b}" for b in FLAGS.batch_sizes)
           + f" | eval s | mean return | obs err @{FLAGS.drift_steps} |")
