@@ -132,3 +132,32 @@ def test_mjx_evaluate_matches_c_mujoco():
                 obs, rew, *_ = g.step(a.astype(np.float64))
                 ret += rew
             np.testing.assert_allclose(float(r.returns[0, i, j]), ret, rtol=1e-4, atol=1e-3)
+
+
+def _const_policy(params, obs, key):
+    return jnp.tanh(params["a"]) + 0.0 * obs[:3]
+
+
+def test_evaluate_cpu_matches_a_hand_rolled_gymnasium_loop():
+    """The CPU path: same returns as stepping gymnasium's env by hand, in-process or in workers."""
+    from cocoa_jax.envs.cpu import evaluate_cpu, make_cpu
+
+    params = {"a": jnp.array([[0.3, -0.2, 0.5], [-0.4, 0.1, 0.0]])}  # 2 seeds
+    key = jax.random.key(3)
+    inproc = evaluate_cpu("hopper", _const_policy, params, key, 2, max_steps=40, num_workers=0)
+    seeds = np.asarray(jax.random.randint(key, (4,), 0, 2**31 - 1))
+    expected = []
+    for i, seed in enumerate(seeds):
+        env = make_cpu("hopper", max_episode_steps=40)
+        env.reset(seed=int(seed))
+        action, ret = np.tanh(np.asarray(params["a"][i // 2])), 0.0
+        for _ in range(40):
+            _, r, term, trunc, _ = env.step(action)
+            ret += r
+            if term or trunc:
+                break
+        expected.append(ret)
+    np.testing.assert_allclose(inproc["returns"].reshape(-1), expected, rtol=1e-6)
+    workers = evaluate_cpu("hopper", _const_policy, params, key, 2, max_steps=40, num_workers=2)
+    np.testing.assert_array_equal(workers["returns"], inproc["returns"])
+    np.testing.assert_array_equal(workers["lengths"], inproc["lengths"])

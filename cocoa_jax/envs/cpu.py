@@ -66,25 +66,52 @@ def make_cpu(name: str, version: str | None = None, *, max_episode_steps: int = 
     return CheckedAction(env, clip)
 
 
-# --- multi-process evaluation ---
+# --- evaluation over many C envs ---
+class _EnvChunk:
+    """A group of C envs stepped in lock-step; finished envs stay put (no autoreset)."""
+
+    def __init__(self, name, version, seeds, max_steps, terminate):
+        self.envs = [make_cpu(name, version, max_episode_steps=max_steps, terminate_when_unhealthy=terminate)
+                     for _ in seeds]
+        self.obs = np.stack([e.reset(seed=int(s))[0] for e, s in zip(self.envs, seeds)])
+        self.alive = np.ones(len(self.envs), bool)
+
+    def step(self, actions):
+        rew = np.zeros(len(self.envs))
+        done = ~self.alive
+        for i, e in enumerate(self.envs):
+            if self.alive[i]:
+                o, r, term, trunc, _ = e.step(actions[i])
+                self.obs[i], rew[i], done[i] = o, r, term or trunc
+        self.alive &= ~done
+        return self.obs, rew, done
+
+
 def _worker(conn, name, version, seeds, max_steps, terminate):
-    envs = [make_cpu(name, version, max_episode_steps=max_steps, terminate_when_unhealthy=terminate) for _ in seeds]
-    obs = np.stack([e.reset(seed=int(s))[0] for e, s in zip(envs, seeds)])
-    alive = np.ones(len(envs), bool)
-    conn.send(obs)
+    chunk = _EnvChunk(name, version, seeds, max_steps, terminate)
+    conn.send(chunk.obs)
     while True:
         actions = conn.recv()
         if actions is None:
             break
-        rew = np.zeros(len(envs))
-        done = ~alive
-        for i, e in enumerate(envs):
-            if alive[i]:  # finished envs stay put (no autoreset)
-                o, r, term, trunc, _ = e.step(actions[i])
-                obs[i], rew[i], done[i] = o, r, term or trunc
-        alive &= ~done
-        conn.send((obs, rew, done))
+        conn.send(chunk.step(actions))
     conn.close()
+
+
+class _InProcess:
+    """A worker's pipe protocol without a process: for few envs, where starting workers (each
+    imports jax and mujoco, seconds apiece) costs more than stepping the envs here."""
+
+    def __init__(self, *args):
+        self._chunk = _EnvChunk(*args)
+        self._reply = self._chunk.obs
+
+    def send(self, actions):
+        if actions is not None:
+            self._reply = self._chunk.step(actions)
+
+    def recv(self):
+        return self._reply
 
 
 def evaluate_cpu(name: str, policy_apply, params, key: jax.Array, num_episodes: int,
@@ -92,16 +119,21 @@ def evaluate_cpu(name: str, policy_apply, params, key: jax.Array, num_episodes: 
                  deterministic: bool = True, num_workers: int | None = None,
                  terminate_when_unhealthy: bool = True) -> dict:
     """Same contract as ``evaluation.evaluate`` on gymnasium's C envs; returns numpy arrays
-    ``returns``, ``lengths``, ``scores`` of shape ``[*lead, E]``."""
+    ``returns``, ``lengths``, ``scores`` of shape ``[*lead, E]``.
+
+    ``num_workers``: worker processes; default all cores, or none (0: step every env in this
+    process) for at most 16 episodes."""
     from cocoa_jax.evaluation import _flatten_lead  # shared params handling
 
     name, version = parse_env_name(name, version)
     flat, lead = _flatten_lead(params, batch_ndim)
     n, e = math.prod(lead), num_episodes
     total = n * e
-    num_workers = min(num_workers or os.cpu_count() or 1, total)
+    if num_workers is None:
+        num_workers = 0 if total <= 16 else (os.cpu_count() or 1)
+    num_workers = min(num_workers, total)
     seeds = np.asarray(jax.random.randint(key, (total,), 0, 2**31 - 1))
-    chunks = np.array_split(np.arange(total), num_workers)
+    chunks = np.array_split(np.arange(total), max(num_workers, 1))
 
     @jax.jit
     def act(obs, t):  # obs [N, E, obs_dim] -> [N, E, act_dim]
@@ -110,14 +142,18 @@ def evaluate_cpu(name: str, policy_apply, params, key: jax.Array, num_episodes: 
         keys = jax.random.split(jax.random.fold_in(key, t), (n, e))
         return jax.vmap(lambda p, o, k: jax.vmap(lambda oo, kk: policy_apply(p, oo, kk))(o, k))(flat, obs, keys)
 
-    ctx = mp.get_context("spawn")  # fork after jax initialised is unsafe
     pipes, procs = [], []
-    for c in chunks:
-        parent, child = ctx.Pipe()
-        p = ctx.Process(target=_worker, args=(child, name, version, seeds[c], max_steps, terminate_when_unhealthy), daemon=True)
-        p.start()
-        pipes.append(parent)
-        procs.append(p)
+    if num_workers == 0:
+        pipes.append(_InProcess(name, version, seeds, max_steps, terminate_when_unhealthy))
+    else:
+        ctx = mp.get_context("spawn")  # fork after jax initialised is unsafe
+        for c in chunks:
+            parent, child = ctx.Pipe()
+            p = ctx.Process(target=_worker, args=(child, name, version, seeds[c], max_steps, terminate_when_unhealthy),
+                            daemon=True)
+            p.start()
+            pipes.append(parent)
+            procs.append(p)
     try:
         obs = np.concatenate([p.recv() for p in pipes])
         ret, length, alive = np.zeros(total), np.zeros(total, np.int32), np.ones(total, bool)
