@@ -1,0 +1,202 @@
+"""Pieces every algorithm shares: train states, one SGD step, the per-epoch cosine LR, anchors, acting.
+
+Anchors (COCOA) enter an update in one of two ways, chosen per call and never inside the losses:
+
+* the batch already carries them (:class:`AnchoredBatch` ``anchors`` / ``next_anchors``, e.g. from
+  ``cocoa_jax.cocoa.anchors.precompute_dataset_anchors(...).take(idx)``), or
+* the algorithm computes them with ``anchor_fn(cocoa_state, obs, key) -> anchors`` (the pure function that
+  ``cocoa_jax.cocoa.anchors.make_anchor_fn`` returns), closed over when the update is built, with the
+  frozen seeker + dynamics in ``state.cocoa``. They are computed once per distinct batch of states (s and
+  s') and shared by the actor, critics, target critics and V.
+
+Because ``cocoa_jax.data.sample`` gathers every leaf, an :class:`AnchoredBatch` holding the *whole* dataset
+plus its precomputed anchors samples anchors together with the rows. Anchors differ per seed (each seed
+has its own seeker and dynamics), so such a dataset has a seed axis on ``anchors`` / ``next_anchors``.
+
+"Alone" algorithms pass ``anchor=None`` to the networks, which ignore it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import jax
+import optax
+from flax import struct
+
+from cocoa_jax.data.buffer import Batch
+from cocoa_jax.networks import NetConfig, network_defaults
+
+Array = jax.Array
+Metrics = dict[str, Array]
+# anchor_fn(cocoa_state, obs [..., obs_dim], key) -> anchors [..., obs_dim]
+AnchorFn = Callable[[Any, Array, Array | None], Array]
+
+
+# --------------------------------------------------------------------------------------------------
+# Config base
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class AlgoConfig:
+    """Fields every algorithm config has. Frozen, so hashable (usable as a static jit argument)."""
+
+    cocoa: bool = False  # False: "alone"; True: "+COCOA" (bilinear networks fed with anchors)
+    anchor_horizon: int = 1  # h of the anchor-seeking rollout (paper: 1; CQL+COCOA medium-expert: 3)
+    net: NetConfig | None = None  # None -> networks.network_defaults(algo, cocoa)
+    max_action: float = 1.0  # env.action_space.high[0]; 1 for the D4RL Gym tasks
+
+    algo_name = "base"  # class attribute (not a field): key for network_defaults
+
+    def __post_init__(self):
+        if self.anchor_horizon < 1:
+            raise ValueError(f"{type(self).__name__}.anchor_horizon must be >= 1, got {self.anchor_horizon}")
+        if self.net is not None and self.net.cocoa != self.cocoa:
+            raise ValueError(
+                f"{type(self).__name__}: cocoa={self.cocoa} but net.cocoa={self.net.cocoa}; they must agree"
+            )
+
+    def net_config(self) -> NetConfig:
+        return self.net if self.net is not None else network_defaults(self.algo_name, self.cocoa)
+
+
+# --------------------------------------------------------------------------------------------------
+# Train state and one SGD step
+# --------------------------------------------------------------------------------------------------
+
+
+@struct.dataclass
+class TrainState:
+    """Params and optimiser state of one network. The optax transformation itself lives in the update
+    closure (rebuilt from the config), so the state is a plain pytree of arrays."""
+
+    params: Any
+    opt_state: Any
+
+
+def init_train_state(params: Any, tx: optax.GradientTransformation) -> TrainState:
+    return TrainState(params, tx.init(params))
+
+
+def sgd_step(ts: TrainState, tx: optax.GradientTransformation, loss_fn: Callable, *args) -> tuple[TrainState, Any]:
+    """One optimiser step on ``loss_fn(params, *args) -> (loss, aux)``; only ``ts.params`` is differentiated."""
+    (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(ts.params, *args)
+    updates, opt_state = tx.update(grads, ts.opt_state, ts.params)
+    return TrainState(optax.apply_updates(ts.params, updates), opt_state), aux
+
+
+def adam(lr: float | optax.Schedule) -> optax.GradientTransformation:
+    # optax defaults equal torch Adam defaults (b1 0.9, b2 0.999, eps 1e-8); no clipping, no weight decay.
+    return optax.adam(lr)
+
+
+def cosine_per_epoch(lr: float, num_epochs: int, steps_per_epoch: int) -> optax.Schedule:
+    """torch ``CosineAnnealingLR(T_max=num_epochs, eta_min=0)`` stepped once per epoch, as a function of the
+    update count: lr0·½(1 + cos(π·e/E)) with e = count // steps_per_epoch, constant within an epoch.
+
+    optax's count is the number of updates already applied, so updates 0..steps_per_epoch-1 use lr0.
+    Past ``num_epochs`` the LR stays 0 (optax clamps; torch's closed form would rise again).
+    """
+    if num_epochs < 1 or steps_per_epoch < 1:
+        raise ValueError(f"cosine_per_epoch needs num_epochs, steps_per_epoch >= 1, got {num_epochs}, {steps_per_epoch}")
+    per_epoch = optax.cosine_decay_schedule(lr, decay_steps=num_epochs, alpha=0.0)
+    return lambda count: per_epoch(count // steps_per_epoch)
+
+
+# --------------------------------------------------------------------------------------------------
+# Batches with anchors
+# --------------------------------------------------------------------------------------------------
+
+
+@struct.dataclass
+class AnchoredBatch(Batch):
+    """A :class:`cocoa_jax.data.Batch` plus optional anchors of ``observations`` / ``next_observations``."""
+
+    anchors: Array | None = None
+    next_anchors: Array | None = None
+
+
+def with_anchors(batch: Batch, anchor_fn: AnchorFn, cocoa_state: Any, key: Array | None = None,
+                 next_obs: bool = True) -> AnchoredBatch:
+    """Fill ``anchors`` (and ``next_anchors`` if ``next_obs``) with ``anchor_fn``, under ``stop_gradient``."""
+    k_obs, k_next = (None, None) if key is None else jax.random.split(key)
+    anc = jax.lax.stop_gradient(anchor_fn(cocoa_state, batch.observations, k_obs))
+    nxt = jax.lax.stop_gradient(anchor_fn(cocoa_state, batch.next_observations, k_next)) if next_obs else None
+    return AnchoredBatch(batch.observations, batch.actions, batch.rewards, batch.next_observations,
+                         batch.terminals, anc, nxt)
+
+
+def resolve_anchors(batch: Batch, cocoa: bool, anchor_fn: AnchorFn | None, cocoa_state: Any, key: Array,
+                    need_next: bool = True) -> tuple[Array | None, Array | None]:
+    """(anchors of s, anchors of s'); (None, None) when alone. Precomputed batch anchors win over anchor_fn.
+
+    The choice is made at trace time from the batch structure (None or not), so it is vmap-safe.
+    """
+    if not cocoa:
+        return None, None
+    anc = getattr(batch, "anchors", None)
+    nxt = getattr(batch, "next_anchors", None) if need_next else None
+    missing = anc is None or (need_next and nxt is None)
+    if missing and anchor_fn is None:
+        raise ValueError(
+            "a +COCOA update needs anchors: pass a batch with `anchors`"
+            + (" and `next_anchors`" if need_next else "")
+            + " (AnchoredBatch / with_anchors) or build the update with anchor_fn=..."
+        )
+    k_obs, k_next = jax.random.split(key)
+    if anc is None:
+        anc = anchor_fn(cocoa_state, batch.observations, k_obs)
+    if need_next and nxt is None:
+        nxt = anchor_fn(cocoa_state, batch.next_observations, k_next)
+    sg = jax.lax.stop_gradient
+    return sg(anc), (sg(nxt) if nxt is not None else None)
+
+
+def flat_scalars(batch: Batch) -> tuple[Array, Array]:
+    """Rewards and terminals as ``[B]`` (datasets store them as [N] or [N, 1])."""
+    lead = batch.observations.shape[:-1]
+    return batch.rewards.reshape(lead), batch.terminals.reshape(lead)
+
+
+# --------------------------------------------------------------------------------------------------
+# Acting (evaluation)
+# --------------------------------------------------------------------------------------------------
+
+
+@struct.dataclass
+class PolicyParams:
+    """What evaluation needs: actor params and, for +COCOA, the frozen anchor models (or None)."""
+
+    actor: Any
+    cocoa: Any = None
+
+
+def policy_anchors(cocoa: bool, anchor_fn: AnchorFn | None, pp: PolicyParams, obs: Array,
+                   key: Array | None) -> Array | None:
+    if not cocoa:
+        return None
+    if anchor_fn is None:
+        raise ValueError("acting with a +COCOA policy needs anchor_fn (build the algorithm with anchor_fn=...)")
+    return jax.lax.stop_gradient(anchor_fn(pp.cocoa, obs, key))
+
+
+@dataclasses.dataclass(frozen=True)
+class Algorithm:
+    """One algorithm bound to its config and sizes; every function is pure and vmappable over seeds.
+
+    * ``init(key, cocoa_state=None) -> state``
+    * ``update(state, batch, key) -> (state, metrics)``
+    * ``act(policy_params, obs, key, deterministic=True) -> action``
+    * ``policy_params(state) -> PolicyParams``
+    """
+
+    name: str
+    config: AlgoConfig
+    obs_dim: int
+    act_dim: int
+    init: Callable
+    update: Callable
+    act: Callable
+    policy_params: Callable

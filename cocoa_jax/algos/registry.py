@@ -1,0 +1,89 @@
+"""``make_algorithm(name, ...)``: one entry point for BC / CQL / IQL, alone or +COCOA."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from cocoa_jax.algos import bc, cql, iql
+from cocoa_jax.algos.common import AlgoConfig, Algorithm, AnchorFn
+
+_MODULES = {"bc": bc, "cql": cql, "iql": iql}
+CONFIGS: dict[str, type[AlgoConfig]] = {"bc": bc.BCConfig, "cql": cql.CQLConfig, "iql": iql.IQLConfig}
+ALGORITHMS = tuple(sorted(_MODULES))
+
+
+def _module(name: str):
+    key = name.lower() if isinstance(name, str) else name
+    if key not in _MODULES:
+        raise ValueError(f"unknown algorithm {name!r}: expected one of {list(ALGORITHMS)}")
+    return key, _MODULES[key]
+
+
+def make_config(name: str, **overrides) -> AlgoConfig:
+    """The Kit-default config of ``name`` with ``overrides`` (field names are checked)."""
+    key, _ = _module(name)
+    cls = CONFIGS[key]
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} field(s) {unknown}: expected some of {sorted(fields)}")
+    return cls(**overrides)
+
+
+def paper_config(name: str, task: str = "", cocoa: bool = False, **overrides) -> AlgoConfig:
+    """The COCOA paper's setting for ``name`` on ``task`` (paper_facts.md): anchor horizon h = 1, except
+    CQL+COCOA on the medium-expert datasets (h = 3); IQL+COCOA expectile 0.6 (IQLConfig's default when
+    cocoa=True). ``overrides`` win."""
+    key, _ = _module(name)
+    settings: dict[str, Any] = {"cocoa": cocoa}
+    if cocoa:
+        settings["anchor_horizon"] = 3 if (key == "cql" and "medium-expert" in task) else 1
+    settings.update(overrides)
+    return make_config(key, **settings)
+
+
+def default_anchor_fn(config: AlgoConfig, act_dim: int, seeker=None) -> AnchorFn:
+    """The real anchor-seeking rollout (cocoa_jax.cocoa.anchors) with h = ``config.anchor_horizon``.
+
+    ``seeker``: the π̃ module; default ``SeekerConfig().network(act_dim)`` (obs → 100 → 100, LN, tanh).
+    Its params and the forward ensemble go in ``state.cocoa`` (``anchors.CocoaState``).
+    """
+    from cocoa_jax.cocoa.anchors import AnchorConfig, make_anchor_fn
+    from cocoa_jax.cocoa.anchor_seeker import SeekerConfig
+
+    seeker = SeekerConfig(max_action=config.max_action).network(act_dim) if seeker is None else seeker
+    return make_anchor_fn(AnchorConfig(horizon=config.anchor_horizon), seeker)
+
+
+def make_algorithm(name: str, obs_dim: int, act_dim: int, config: AlgoConfig | None = None,
+                   anchor_fn: AnchorFn | None = None, **overrides) -> Algorithm:
+    """Bind algorithm ``name`` to a config and sizes.
+
+    ``config`` defaults to ``make_config(name, **overrides)``. For +COCOA, ``anchor_fn`` defaults to the real
+    anchor-seeking rollout (:func:`default_anchor_fn`); pass your own ``anchor_fn(cocoa_state, obs, key)``
+    to change it, and give the frozen models to ``init(key, cocoa_state)``.
+    """
+    key, mod = _module(name)
+    if config is None:
+        config = make_config(key, **overrides)
+    elif overrides:
+        raise ValueError("make_algorithm: pass either config= or field overrides, not both")
+    if not isinstance(config, CONFIGS[key]):
+        raise ValueError(f"algorithm {key!r} needs a {CONFIGS[key].__name__}, got {type(config).__name__}")
+    if config.cocoa and anchor_fn is None:
+        anchor_fn = default_anchor_fn(config, act_dim)
+
+    def init(rng, cocoa_state: Any = None):
+        return mod.init(rng, config, obs_dim, act_dim, cocoa_state)
+
+    return Algorithm(
+        name=key,
+        config=config,
+        obs_dim=obs_dim,
+        act_dim=act_dim,
+        init=init,
+        update=mod.make_update(config, act_dim, anchor_fn),
+        act=mod.make_act(config, act_dim, anchor_fn),
+        policy_params=mod.policy_params,
+    )

@@ -1,0 +1,268 @@
+"""Training-throughput benchmark: BC / CQL / IQL, alone and +COCOA, vmapped over seeds on one device.
+
+Times ``jit(lax.scan(vmap(update)))`` over ``--updates`` updates on random data of the task's widths
+(batches sampled per seed from one shared dataset, as in training). +COCOA includes the anchor
+computation (real ``cocoa.anchors`` rollout through a random-init anchor seeker and a random-init
+``cocoa_jax.dynamics`` forward ensemble, h = ``--horizon``) for s and s' in every update, or, with
+``--anchor_mode=precomputed``, gathers anchors precomputed once for the whole dataset.
+
+Reported per (algo, variant, seeds): compile time, best-of-``--repeats`` run time, updates/s per seed and
+in aggregate, FLOPs per update from XLA's cost analysis of one vmapped update (the scan's own cost
+analysis counts its body once), achieved TFLOP/s, the program's memory (``compiled.memory_analysis``) and
+the device's peak bytes in use so far (``memory_stats()['peak_bytes_in_use']``, monotone over the run).
+
+CPU check:  python -m experiments.bench_train --tiny --seeds=1,2 --updates=20 --repeats=1
+GPU:        PYTHONPATH=/tmp/site:. python -m experiments.bench_train --out=/tmp/bench.json
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from absl import app, flags
+
+from cocoa_jax import algos
+from cocoa_jax.cocoa.anchor_seeker import SeekerConfig
+from cocoa_jax.cocoa.anchors import CocoaState, precompute_dataset_anchors
+from cocoa_jax.data.buffer import Batch
+from cocoa_jax.dynamics import forward_config, init_model
+from cocoa_jax.networks import NetConfig
+
+DIMS = {"hopper": (11, 3), "halfcheetah": (17, 6), "walker2d": (17, 6)}
+
+FLAGS = flags.FLAGS
+flags.DEFINE_list("algos", ["bc", "cql", "iql"], "algorithms to time")
+flags.DEFINE_list("variants", ["alone", "cocoa"], "'alone' and/or 'cocoa'")
+flags.DEFINE_list("seeds", ["1", "4", "16"], "numbers of vmapped seeds")
+flags.DEFINE_integer("updates", 1000, "updates per timed scan")
+flags.DEFINE_integer("batch_size", 256, "batch size per seed")
+flags.DEFINE_enum("env", "hopper", list(DIMS), "observation / action widths")
+flags.DEFINE_integer("dataset_size", 100_000, "rows of the random dataset (shared by all seeds)")
+flags.DEFINE_integer("horizon", 1, "anchor-seeking horizon h for +COCOA")
+flags.DEFINE_enum("anchor_mode", "online", ["online", "precomputed"],
+                  "online: anchors of s and s' computed in every update; precomputed: once for the dataset")
+flags.DEFINE_enum("precision", "float32", ["float32", "tensorfloat32", "bfloat16"],
+                  "jax.default_matmul_precision for tracing and running")
+flags.DEFINE_integer("repeats", 3, "timed runs per config (best is reported)")
+flags.DEFINE_bool("tiny", False, "tiny networks and dynamics (CPU smoke run)")
+flags.DEFINE_string("out", "", "write results as JSON here")
+
+
+# --------------------------------------------------------------------------------------------------
+# Setup
+# --------------------------------------------------------------------------------------------------
+
+
+def _config(name: str, cocoa: bool, tiny: bool, horizon: int):
+    over = {"cocoa": cocoa, "anchor_horizon": horizon}
+    if tiny:
+        init = "orthogonal" if name == "iql" else "torch"
+        over["net"] = NetConfig(cocoa=cocoa, hidden_dims=(32, 32), tr_hidden_dims=(16,), embedding_dim=2, init=init)
+    return algos.make_config(name, **over)
+
+
+def _cocoa_states(keys, obs_dim: int, act_dim: int, tiny: bool):
+    """Random-init seeker + forward ensemble per seed (leading [S] axis)."""
+    seeker_cfg = SeekerConfig(hidden_dims=(16,) if tiny else (100, 100))
+    seeker = seeker_cfg.network(act_dim)
+    dyn_cfg = (forward_config(obs_dim, act_dim, hidden=(32,), weight_decays=(0.0, 0.0)) if tiny
+               else forward_config(obs_dim, act_dim))
+
+    def one(k):
+        k_s, k_d = jax.random.split(k)
+        return CocoaState(seeker.init(k_s, jnp.zeros((1, obs_dim))), init_model(k_d, dyn_cfg))
+
+    return jax.vmap(one)(keys), seeker
+
+
+def _dataset(key, n: int, obs_dim: int, act_dim: int) -> Batch:
+    k = jax.random.split(key, 4)
+    return Batch(
+        observations=jax.random.normal(k[0], (n, obs_dim)),
+        actions=jax.random.uniform(k[1], (n, act_dim), minval=-1.0, maxval=1.0),
+        rewards=jax.random.normal(k[2], (n,)),
+        next_observations=jax.random.normal(k[3], (n, obs_dim)),
+        terminals=jnp.zeros((n,)),
+    )
+
+
+def _make_step(alg, batch_size: int, precomputed: bool):
+    """One update for all seeds: per-seed batches from the shared dataset, then vmap(update)."""
+
+    def one_seed(state, data, anchors, key):
+        k_idx, k_upd = jax.random.split(key)
+        idx = jax.random.randint(k_idx, (batch_size,), 0, data.observations.shape[0])
+        b = jax.tree.map(lambda x: jnp.take(x, idx, axis=0), data)
+        if precomputed:  # per-seed anchors [N, obs] for this seed's models
+            anc, nxt = anchors.take(idx)
+            b = algos.AnchoredBatch(b.observations, b.actions, b.rewards, b.next_observations, b.terminals, anc, nxt)
+        return alg.update(state, b, k_upd)
+
+    def step(states, data, anchors, keys):
+        return jax.vmap(one_seed, in_axes=(0, None, 0 if precomputed else None, 0))(states, data, anchors, keys)
+
+    return step
+
+
+def _make_run(step, updates: int):
+    def run(states, data, anchors, keys):  # keys [S]
+        per_step = jax.vmap(lambda k: jax.random.split(k, updates), out_axes=1)(keys)  # [U, S]
+        states, m = jax.lax.scan(lambda s, ks: step(s, data, anchors, ks), states, per_step)
+        return states, jax.tree.map(lambda x: x[-1], m)  # last step's metrics only
+
+    return jax.jit(run, donate_argnums=0)
+
+
+def _flops(cost) -> float | None:
+    if isinstance(cost, (list, tuple)):
+        cost = cost[0] if cost else None
+    if not cost:
+        return None
+    f = cost.get("flops")
+    return float(f) if f is not None and f > 0 else None
+
+
+def _peak_bytes() -> int | None:
+    try:
+        stats = jax.devices()[0].memory_stats()
+    except Exception:  # some backends do not implement it
+        return None
+    return None if not stats else stats.get("peak_bytes_in_use")
+
+
+# --------------------------------------------------------------------------------------------------
+# One configuration
+# --------------------------------------------------------------------------------------------------
+
+
+def bench_one(name: str, variant: str, num_seeds: int) -> dict:
+    obs_dim, act_dim = DIMS[FLAGS.env]
+    cocoa = variant == "cocoa"
+    precomputed = cocoa and FLAGS.anchor_mode == "precomputed"
+    config = _config(name, cocoa, FLAGS.tiny, FLAGS.horizon)
+    root = jax.random.PRNGKey(0)
+    seed_keys = jax.random.split(root, num_seeds)
+    data = _dataset(jax.random.fold_in(root, 1), FLAGS.dataset_size, obs_dim, act_dim)
+
+    anchor_fn, cocoa_states, anchors = None, None, None
+    if cocoa:
+        cocoa_states, seeker = _cocoa_states(jax.vmap(lambda k: jax.random.fold_in(k, 2))(seed_keys), obs_dim,
+                                             act_dim, FLAGS.tiny)
+        anchor_fn = algos.default_anchor_fn(config, act_dim, seeker=seeker)
+    alg = algos.make_algorithm(name, obs_dim, act_dim, config=config, anchor_fn=anchor_fn)
+
+    with jax.default_matmul_precision(FLAGS.precision):
+        t0 = time.perf_counter()
+        if precomputed:
+            anchors = jax.jit(jax.vmap(lambda cs: precompute_dataset_anchors(
+                anchor_fn, cs, data.observations, data.next_observations)))(cocoa_states)
+            jax.block_until_ready(anchors)
+        precompute_s = time.perf_counter() - t0
+        states = jax.vmap(alg.init)(jax.vmap(lambda k: jax.random.fold_in(k, 0))(seed_keys), cocoa_states)
+        run_keys = jax.vmap(lambda k: jax.random.fold_in(k, 3))(seed_keys)
+        step = _make_step(alg, FLAGS.batch_size, precomputed)
+        run = _make_run(step, FLAGS.updates)
+
+        flops_per_update = _flops(jax.jit(step).lower(states, data, anchors, run_keys).cost_analysis())
+        t0 = time.perf_counter()
+        compiled = run.lower(states, data, anchors, run_keys).compile()
+        compile_s = time.perf_counter() - t0
+        mem = compiled.memory_analysis()
+
+        states, m = compiled(states, data, anchors, run_keys)  # warm-up (first execution)
+        jax.block_until_ready((states, m))
+        times = []
+        for r in range(FLAGS.repeats):
+            keys = jax.vmap(lambda k: jax.random.fold_in(k, 10 + r))(seed_keys)
+            t0 = time.perf_counter()
+            states, m = compiled(states, data, anchors, keys)
+            jax.block_until_ready((states, m))
+            times.append(time.perf_counter() - t0)
+
+    best = min(times)
+    finite = bool(all(np.isfinite(np.asarray(v)).all() for v in m.values()))
+    row = {
+        "algo": name, "variant": variant, "seeds": num_seeds, "env": FLAGS.env, "obs_dim": obs_dim,
+        "act_dim": act_dim, "batch_size": FLAGS.batch_size, "updates": FLAGS.updates,
+        "precision": FLAGS.precision, "anchor_mode": FLAGS.anchor_mode if cocoa else None,
+        "horizon": FLAGS.horizon if cocoa else None, "tiny": FLAGS.tiny,
+        "compile_s": compile_s, "precompute_anchors_s": precompute_s if precomputed else None,
+        "run_s": best, "run_s_all": times,
+        "updates_per_s_per_seed": FLAGS.updates / best,
+        "updates_per_s_total": FLAGS.updates * num_seeds / best,
+        "gflop_per_update_all_seeds": None if flops_per_update is None else flops_per_update / 1e9,
+        "tflop_per_s": None if flops_per_update is None else flops_per_update * FLAGS.updates / best / 1e12,
+        "program_temp_mb": None if mem is None else mem.temp_size_in_bytes / 2**20,
+        "program_arg_mb": None if mem is None else mem.argument_size_in_bytes / 2**20,
+        "peak_bytes_in_use_so_far": _peak_bytes(),
+        "metrics_finite": finite,
+    }
+    return row
+
+
+# --------------------------------------------------------------------------------------------------
+# Main
+# --------------------------------------------------------------------------------------------------
+
+
+def _fmt(v, spec):
+    return "-" if v is None else format(v, spec)
+
+
+def print_table(rows):
+    head = (f"{'algo':5} {'variant':7} {'S':>3} {'compile s':>9} {'run s':>8} {'upd/s/seed':>10} {'upd/s tot':>10} "
+            f"{'GFLOP/upd':>9} {'TFLOP/s':>8} {'temp MB':>8} {'peak MB':>8} ok")
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        if "error" in r:
+            print(f"{r['algo']:5} {r['variant']:7} {r['seeds']:>3} FAILED: {r['error'][:120]}")
+            continue
+        peak = None if r["peak_bytes_in_use_so_far"] is None else r["peak_bytes_in_use_so_far"] / 2**20
+        print(f"{r['algo']:5} {r['variant']:7} {r['seeds']:>3} {r['compile_s']:>9.2f} {r['run_s']:>8.3f} "
+              f"{r['updates_per_s_per_seed']:>10.1f} {r['updates_per_s_total']:>10.1f} "
+              f"{_fmt(r['gflop_per_update_all_seeds'], '>9.3f')} {_fmt(r['tflop_per_s'], '>8.3f')} "
+              f"{_fmt(r['program_temp_mb'], '>8.1f')} {_fmt(peak, '>8.1f')} {'y' if r['metrics_finite'] else 'NaN!'}")
+
+
+def main(argv):
+    del argv
+    for v in FLAGS.variants:
+        if v not in ("alone", "cocoa"):
+            raise ValueError(f"--variants: unknown {v!r}; expected 'alone' and/or 'cocoa'")
+    seeds = [int(s) for s in FLAGS.seeds]
+    dev = jax.devices()[0]
+    print(f"device: {dev.platform} {dev.device_kind}  jax {jax.__version__}  env {FLAGS.env} {DIMS[FLAGS.env]}  "
+          f"batch {FLAGS.batch_size}  updates {FLAGS.updates}  precision {FLAGS.precision}  "
+          f"anchors {FLAGS.anchor_mode} h={FLAGS.horizon}  tiny={FLAGS.tiny}", flush=True)
+    rows = []
+    for name in FLAGS.algos:
+        for variant in FLAGS.variants:
+            for s in seeds:
+                try:
+                    row = bench_one(name, variant, s)
+                except Exception as e:  # e.g. out of device memory: record it and go on with the rest
+                    rows.append({"algo": name, "variant": variant, "seeds": s, "error": f"{type(e).__name__}: {e}"[:500]})
+                    print(f"  FAILED {name} {variant} S={s}: {rows[-1]['error'][:200]}", flush=True)
+                    continue
+                rows.append(row)
+                print(f"  done {name} {variant} S={s}: {row['updates_per_s_total']:.1f} upd/s total, "
+                      f"compile {row['compile_s']:.1f}s", flush=True)
+    print()
+    print_table(rows)
+    if FLAGS.out:
+        meta = {"device": f"{dev.platform} {dev.device_kind}", "jax": jax.__version__,
+                "flags": {k: FLAGS[k].value for k in ("algos", "variants", "seeds", "updates", "batch_size", "env",
+                                                      "dataset_size", "horizon", "anchor_mode", "precision",
+                                                      "repeats", "tiny")}}
+        with open(FLAGS.out, "w") as f:
+            json.dump({"meta": meta, "rows": rows}, f, indent=2)
+        print(f"wrote {FLAGS.out}")
+
+
+if __name__ == "__main__":
+    app.run(main)

@@ -1,0 +1,255 @@
+"""BC / CQL / IQL loss pieces against hand-computed numpy values (offlinerlkit.md §1.3-1.5, §2-4)."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cocoa_jax import algos
+from cocoa_jax.algos import bc, cql, iql
+from cocoa_jax.algos import sac_common as sac
+from cocoa_jax.data.buffer import Batch
+from cocoa_jax.networks import NetConfig, TanhGaussian, make_critic
+
+TINY = NetConfig(hidden_dims=(3,))
+
+
+def _np(x):
+    return np.asarray(x, np.float64)
+
+
+def _mlp_np(layers, x, out_act=None):
+    """Kit MLP in numpy: ReLU hidden layers, linear output. layers: [(W, b), ...]."""
+    for w, b in layers[:-1]:
+        x = np.maximum(x @ w + b, 0.0)
+    w, b = layers[-1]
+    y = x @ w + b
+    return out_act(y) if out_act else y
+
+
+def _critic_layers(params, i):
+    p = params["params"]["critics"]
+    return [(_np(p["trunk"]["mlp"]["Linear_0"]["kernel"][i]), _np(p["trunk"]["mlp"]["Linear_0"]["bias"][i])),
+            (_np(p["out"]["kernel"][i]), _np(p["out"]["bias"][i]))]
+
+
+# ------------------------------------------------------------------------------------------------ SAC pieces
+
+
+def test_tanh_gaussian_log_prob_matches_kit_formula():
+    mu = jnp.array([[0.3, -1.2], [2.0, 0.0]])
+    log_std = jnp.array([[-0.5, 0.1], [-5.0, 2.0]])
+    key = jax.random.PRNGKey(3)
+    a, logp = sac.sample_tanh_gaussian(TanhGaussian(mu, log_std), key)
+    eps = _np(jax.random.normal(key, mu.shape))
+    mu_, ls = _np(mu), _np(log_std)
+    u = mu_ + np.exp(ls) * eps
+    kit = (-0.5 * eps**2 - ls - 0.5 * math.log(2 * math.pi)).sum(-1) - np.log(1 - np.tanh(u) ** 2 + 1e-6).sum(-1)
+    np.testing.assert_allclose(_np(a), np.tanh(u), rtol=1e-6)
+    np.testing.assert_allclose(_np(logp), kit, rtol=1e-5, atol=1e-5)
+    # sample_shape prepends independent draws of the same distribution
+    a_n, logp_n = sac.sample_tanh_gaussian(TanhGaussian(mu, log_std), key, (4,))
+    assert a_n.shape == (4, 2, 2) and logp_n.shape == (4, 2)
+
+
+def test_alpha_loss_value_gradient_and_clamp():
+    logp, h = jnp.array([-1.0, 2.0]), -3.0
+    loss, _ = sac.alpha_loss(jnp.asarray(0.3), logp, h)
+    np.testing.assert_allclose(float(loss), -0.3 * np.mean([-1 - 3, 2 - 3]), rtol=1e-6)
+    # dL/dlog_alpha = -mean(logp + H) = 1.5 > 0, so one Adam step lowers log α by lr (first Adam step ≈ lr·sign)
+    ts, tx = sac.init_alpha(1e-4)
+    ts2, m = sac.update_alpha(ts, tx, logp, h)
+    np.testing.assert_allclose(float(ts2.params), -1e-4, rtol=1e-3)
+    np.testing.assert_allclose(float(m["alpha_loss"]), 0.0, atol=1e-7)  # log α = 0 at init (α = 1)
+    assert float(sac.alpha_value(jnp.log(2.0), clamp=True)) == 1.0
+    np.testing.assert_allclose(float(sac.alpha_value(jnp.log(2.0), clamp=False)), 2.0, rtol=1e-6)
+
+
+def test_polyak():
+    target = {"w": jnp.array([1.0, 2.0]), "b": jnp.array(0.0)}
+    online = {"w": jnp.array([3.0, -2.0]), "b": jnp.array(10.0)}
+    out = sac.polyak(target, online, 0.005)
+    np.testing.assert_allclose(_np(out["w"]), 0.995 * np.array([1, 2]) + 0.005 * np.array([3, -2]), rtol=1e-6)
+    np.testing.assert_allclose(float(out["b"]), 0.05, rtol=1e-6)
+
+
+def test_cosine_schedule_is_per_epoch_piecewise_constant():
+    sched = algos.cosine_per_epoch(1.0, num_epochs=4, steps_per_epoch=10)
+    lrs = np.array([float(sched(jnp.asarray(c))) for c in range(45)])
+    expect = np.repeat([0.5 * (1 + math.cos(math.pi * e / 4)) for e in range(4)], 10)
+    np.testing.assert_allclose(lrs[:40], expect, rtol=1e-6, atol=1e-7)
+    assert lrs[0] == 1.0 and np.all(lrs[40:] == 0.0)
+    # IQL's actor uses it with the Kit's 1000 x 1000
+    s = algos.IQLConfig().actor_schedule()
+    np.testing.assert_allclose([float(s(0)), float(s(999)), float(s(1000))],
+                               [3e-4, 3e-4, 3e-4 * 0.5 * (1 + math.cos(math.pi / 1000))], rtol=1e-6)
+    assert algos.IQLConfig(lr_decay=False).actor_schedule() == 3e-4
+
+
+# ------------------------------------------------------------------------------------------------ CQL
+
+
+def _cql_fixture(b=2, n=3, obs_dim=2, act_dim=1):
+    critic = make_critic(TINY, 2)
+    params = jax.jit(critic.init)(jax.random.PRNGKey(0), jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim)))
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(b, obs_dim)).astype(np.float32)
+    act = rng.uniform(-1, 1, (b, act_dim)).astype(np.float32)
+    samples = cql.CQLSamples(
+        pi=jnp.asarray(rng.uniform(-1, 1, (n, b, act_dim)), jnp.float32),
+        logp_pi=jnp.asarray(rng.normal(size=(n, b)), jnp.float32),
+        next_pi=jnp.asarray(rng.uniform(-1, 1, (n, b, act_dim)), jnp.float32),
+        logp_next_pi=jnp.asarray(rng.normal(size=(n, b)), jnp.float32),
+        rand=jnp.asarray(rng.uniform(-1, 1, (n, b, act_dim)), jnp.float32),
+    )
+    target = rng.normal(size=(b,)).astype(np.float32)
+    return critic, params, obs, act, samples, target
+
+
+def _q_np(params, i, obs, act):
+    obs_b = np.broadcast_to(obs, (*act.shape[:-1], obs.shape[-1]))
+    return _mlp_np(_critic_layers(params, i), np.concatenate([obs_b, act], -1))[..., 0]
+
+
+def _logsumexp(x, axis):
+    m = x.max(axis=axis, keepdims=True)
+    return (m + np.log(np.exp(x - m).sum(axis=axis, keepdims=True))).squeeze(axis)
+
+
+@pytest.mark.parametrize("grouping", ["per_row", "per_state"])
+def test_cql_conservative_term_by_hand(grouping):
+    critic, params, obs, act, samples, target = _cql_fixture()
+    w, t = 5.0, 2.0
+    config = algos.CQLConfig(net=TINY, cql_weight=w, temperature=t, lse_grouping=grouping)
+    loss_fn = jax.jit(lambda p, o, a, y, smp: cql.critic_loss(p, critic, o, a, None, y, smp, config))
+    loss, (m, cons) = loss_fn(params, jnp.asarray(obs), jnp.asarray(act), jnp.asarray(target), samples)
+    d = act.shape[-1]
+    total = 0.0
+    for i in range(2):
+        q_data = _q_np(params, i, obs, act)
+        v1 = _q_np(params, i, obs, _np(samples.pi)) - _np(samples.logp_pi)
+        v2 = _q_np(params, i, obs, _np(samples.next_pi)) - _np(samples.logp_next_pi)  # next actions scored at s
+        v3 = _q_np(params, i, obs, _np(samples.rand)) - np.log(0.5**d)
+        v = np.stack([v1, v2, v3]) / t  # [3, N, B]
+        if grouping == "per_row":  # Kit: logsumexp over the 3 values of each of the B·N rows
+            lse_mean = _logsumexp(v, 0).mean()
+        else:  # original CQL: one logsumexp over all 3N values of each state
+            lse_mean = _logsumexp(v.reshape(-1, v.shape[-1]), 0).mean()
+        c_i = w * t * lse_mean - w * q_data.mean()
+        td_i = np.mean((q_data - target) ** 2)
+        np.testing.assert_allclose(float(cons[i]), c_i, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(float(m[f"td_loss{i + 1}"]), td_i, rtol=1e-5, atol=1e-6)
+        total += td_i + c_i
+    np.testing.assert_allclose(float(loss), total, rtol=1e-5, atol=1e-5)
+
+
+def test_cql_groupings_differ_and_lagrange_form():
+    critic, params, obs, act, samples, target = _cql_fixture(n=4)
+    args = (jnp.asarray(obs), jnp.asarray(act), jnp.asarray(target), samples)
+
+    def loss_fn(cfg, cql_alpha=None):
+        return jax.jit(lambda p, o, a, y, smp: cql.critic_loss(p, critic, o, a, None, y, smp, cfg, cql_alpha))
+
+    _, (_, c_row) = loss_fn(algos.CQLConfig(net=TINY, lse_grouping="per_row"))(params, *args)
+    _, (_, c_state) = loss_fn(algos.CQLConfig(net=TINY, lse_grouping="per_state"))(params, *args)
+    assert np.all(np.abs(_np(c_row) - _np(c_state)) > 1e-3)
+    cfg = algos.CQLConfig(net=TINY, with_lagrange=True)
+    loss, (m, cons) = loss_fn(cfg, jnp.asarray(0.5))(params, *args)
+    td = sum(float(m[f"td_loss{i}"]) for i in (1, 2))
+    np.testing.assert_allclose(float(loss), td + 0.5 * float(jnp.sum(cons - 10.0)), rtol=1e-5)
+
+
+# ------------------------------------------------------------------------------------------------ IQL, BC
+
+
+def test_iql_expectile_loss_and_advantage_weights():
+    diff = jnp.array([1.0, -2.0, 0.0])
+    np.testing.assert_allclose(float(iql.expectile_loss(diff, 0.7)), (0.7 * 1 + 0.3 * 4 + 0.0) / 3, rtol=1e-6)
+    w = iql.advantage_weights(jnp.array([0.0, 1.0, 2.0, -1.0]), 3.0, 100.0)
+    np.testing.assert_allclose(_np(w), [1.0, math.exp(3.0), 100.0, math.exp(-3.0)], rtol=1e-5)  # e^6 ≈ 403 → 100
+
+
+def test_iql_update_losses_by_hand():
+    """With fresh nets the target critics equal the online ones; check L_V and the actor's weights by hand."""
+    config = algos.IQLConfig(net=TINY)
+    st = jax.jit(lambda k: iql.init(k, config, 2, 1))(jax.random.PRNGKey(0))
+    rng = np.random.default_rng(1)
+    obs = rng.normal(size=(5, 2)).astype(np.float32)
+    act = rng.uniform(-1, 1, (5, 1)).astype(np.float32)
+    b = Batch(jnp.asarray(obs), jnp.asarray(act), jnp.ones(5), jnp.asarray(obs), jnp.zeros(5))
+    _, m = jax.jit(iql.make_update(config, 1))(st, b, jax.random.PRNGKey(0))
+    q = np.minimum(_q_np(st.critic_target, 0, obs, act), _q_np(st.critic_target, 1, obs, act))
+    pv = st.value.params["params"]
+    v = _mlp_np([(_np(pv["trunk"]["mlp"]["Linear_0"]["kernel"]), _np(pv["trunk"]["mlp"]["Linear_0"]["bias"])),
+                 (_np(pv["out"]["kernel"]), _np(pv["out"]["bias"]))], obs)[:, 0]
+    u = q - v
+    np.testing.assert_allclose(float(m["value_loss"]), np.mean(np.where(u > 0, 0.7, 0.3) * u**2), rtol=1e-5)
+    assert algos.IQLConfig(cocoa=True).expectile_value == 0.6
+
+
+def test_bc_mse_by_hand():
+    config = algos.BCConfig(net=TINY)
+    st = jax.jit(lambda k: bc.init(k, config, 2, 2))(jax.random.PRNGKey(0))
+    rng = np.random.default_rng(2)
+    obs = rng.normal(size=(6, 2)).astype(np.float32)
+    act = rng.uniform(-1, 1, (6, 2)).astype(np.float32)
+    b = Batch(jnp.asarray(obs), jnp.asarray(act), jnp.zeros(6), jnp.asarray(obs), jnp.zeros(6))
+    _, m = jax.jit(bc.make_update(config, 2))(st, b, jax.random.PRNGKey(0))
+    p = st.actor.params["params"]
+    pred = _mlp_np([(_np(p["trunk"]["mlp"]["Linear_0"]["kernel"]), _np(p["trunk"]["mlp"]["Linear_0"]["bias"])),
+                    (_np(p["out"]["kernel"]), _np(p["out"]["bias"]))], obs, np.tanh)
+    np.testing.assert_allclose(float(m["actor_loss"]), np.mean((pred - act) ** 2), rtol=1e-5)
+
+
+# ------------------------------------------------------------------------------------------------ configs, registry
+
+
+def test_reference_defaults():
+    c = algos.CQLConfig()
+    assert (c.cql_weight, c.temperature, c.num_repeat_actions) == (5.0, 1.0, 10)
+    assert c.deterministic_backup and not c.with_lagrange and not c.max_q_backup and c.auto_alpha
+    assert (c.actor_lr, c.critic_lr, c.alpha_lr, c.gamma, c.tau) == (1e-4, 3e-4, 1e-4, 0.99, 0.005)
+    assert c.lse_grouping == "per_row" and not c.alpha_clamp
+    assert c.net_config().hidden_dims == (256, 256, 256) and c.net_config().init == "torch"
+    i = algos.IQLConfig()
+    assert (i.expectile_value, i.temperature, i.exp_adv_max) == (0.7, 3.0, 100.0)
+    assert algos.IQLConfig(cocoa=True).expectile_value == 0.6
+    assert i.lr_decay and (i.num_epochs, i.steps_per_epoch) == (1000, 1000) and i.dropout_rate is None
+    assert (i.actor_lr, i.critic_lr, i.value_lr) == (3e-4, 3e-4, 3e-4)
+    assert i.net_config().hidden_dims == (256, 256) and i.net_config().init == "orthogonal"
+    b = algos.BCConfig()
+    assert b.lr == 3e-4 and b.net_config().hidden_dims == (256, 256)
+    # paper: CQL+COCOA h = 3 on medium-expert, else 1
+    assert algos.paper_config("cql", "hopper-medium-expert-v2", cocoa=True).anchor_horizon == 3
+    assert algos.paper_config("cql", "hopper-medium-v2", cocoa=True).anchor_horizon == 1
+    assert algos.paper_config("iql", "hopper-medium-expert-v2", cocoa=True).anchor_horizon == 1
+
+
+def test_registry_errors():
+    with pytest.raises(ValueError, match=r"unknown algorithm 'sac'.*\['bc', 'cql', 'iql'\]"):
+        algos.make_algorithm("sac", 3, 1)
+    with pytest.raises(ValueError, match="unknown CQLConfig field"):
+        algos.make_config("cql", cql_wieght=1.0)
+    with pytest.raises(ValueError, match="lse_grouping"):
+        algos.CQLConfig(lse_grouping="per_batch")
+    with pytest.raises(ValueError, match="needs a IQLConfig"):
+        algos.make_algorithm("iql", 3, 1, config=algos.CQLConfig())
+    with pytest.raises(ValueError, match="net.cocoa"):
+        algos.CQLConfig(cocoa=True, net=TINY)
+
+
+def test_cocoa_needs_anchors():
+    net = NetConfig(cocoa=True, hidden_dims=(4,), tr_hidden_dims=(4,), embedding_dim=2)
+    config = algos.BCConfig(cocoa=True, net=net)
+    st = jax.jit(lambda k: bc.init(k, config, 2, 1))(jax.random.PRNGKey(0))
+    b = Batch(jnp.ones((3, 2)), jnp.zeros((3, 1)), jnp.zeros(3), jnp.ones((3, 2)), jnp.zeros(3))
+    with pytest.raises(ValueError, match="needs anchors"):
+        bc.make_update(config, 1, anchor_fn=None)(st, b, jax.random.PRNGKey(0))
+    # precomputed anchors in the batch work without an anchor_fn, and equal computing them on the fly
+    fn = lambda cs, obs, key: 0.5 * obs
+    anchored = jax.jit(lambda b: algos.with_anchors(b, fn, None))(b)
+    _, m1 = jax.jit(bc.make_update(config, 1, anchor_fn=None))(st, anchored, jax.random.PRNGKey(0))
+    _, m2 = jax.jit(bc.make_update(config, 1, anchor_fn=fn))(st, b, jax.random.PRNGKey(0))
+    np.testing.assert_allclose(float(m1["actor_loss"]), float(m2["actor_loss"]), rtol=1e-6)
