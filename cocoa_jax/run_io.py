@@ -1,0 +1,181 @@
+"""What a training run writes: orbax checkpoints, per-seed logs (JSONL, CSV, TensorBoard), the plot.
+
+Everything is written so that a run killed at any point resumes cleanly: checkpoints are orbax's
+(atomic: a step directory appears only when complete), JSON files go through a temporary file and a
+rename, and on resume the per-epoch logs are cut back to the checkpoint's epoch, so a resumed run's
+logs equal those of an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import pathlib
+import tempfile
+from typing import Any
+
+import numpy as np
+import orbax.checkpoint as ocp
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, indent=1)
+        os.replace(tmp, path)
+    except BaseException:
+        pathlib.Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+class CheckpointStore:
+    """Numbered training checkpoints (pytree + JSON metadata) and named one-off ones (e.g. models)."""
+
+    def __init__(self, directory: str | os.PathLike, max_to_keep: int = 2):
+        self.directory = pathlib.Path(directory).expanduser().absolute()
+        # Synchronous saves: the next epoch donates the state buffers being written.
+        options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
+                                               enable_async_checkpointing=False)
+        self._manager = ocp.CheckpointManager(self.directory / "steps", options=options)
+
+    def save(self, step: int, tree: Any, meta: dict) -> None:
+        self._manager.save(step, args=ocp.args.Composite(tree=ocp.args.StandardSave(tree),
+                                                         meta=ocp.args.JsonSave(meta)), force=True)
+        self._manager.wait_until_finished()
+
+    def restore_latest(self, template: Any) -> tuple[Any, dict] | None:
+        """(tree, meta) of the newest checkpoint, shaped like ``template``; None if there is none."""
+        step = self._manager.latest_step()
+        if step is None:
+            return None
+        abstract = _abstract(template)
+        out = self._manager.restore(step, args=ocp.args.Composite(tree=ocp.args.StandardRestore(abstract),
+                                                                  meta=ocp.args.JsonRestore()))
+        return out["tree"], out["meta"]
+
+    def save_named(self, name: str, tree: Any, meta: dict) -> None:
+        path = self.directory / name
+        with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
+            ckptr.save(path, args=ocp.args.Composite(tree=ocp.args.StandardSave(tree),
+                                                     meta=ocp.args.JsonSave(_jsonable(meta))), force=True)
+
+    def restore_named(self, name: str, template: Any) -> tuple[Any, dict] | None:
+        path = self.directory / name
+        if not path.exists():
+            return None
+        with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
+            out = ckptr.restore(path, args=ocp.args.Composite(tree=ocp.args.StandardRestore(_abstract(template)),
+                                                              meta=ocp.args.JsonRestore()))
+        return out["tree"], out["meta"]
+
+
+def _abstract(template: Any) -> Any:
+    import jax
+
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype), template)
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
+class RunLogger:
+    """Per-epoch rows to ``metrics.jsonl`` (one line per epoch, per-seed lists), ``metrics.csv``
+    (one line per epoch and seed) and TensorBoard (``tb/``, scalars ``seed_<i>/<name>``)."""
+
+    def __init__(self, workdir: pathlib.Path, num_seeds: int, resume_epoch: int = 0):
+        self.workdir = pathlib.Path(workdir)
+        self.num_seeds = num_seeds
+        self._jsonl_path = self.workdir / "metrics.jsonl"
+        self._csv_path = self.workdir / "metrics.csv"
+        rows = []
+        if resume_epoch > 0 and self._jsonl_path.exists():
+            rows = [json.loads(line) for line in self._jsonl_path.read_text().splitlines() if line.strip()]
+            rows = [r for r in rows if r["epoch"] <= resume_epoch]
+        # Rewrite both files from the kept rows: a resumed run's logs equal an uninterrupted run's.
+        self._jsonl = open(self._jsonl_path, "w")
+        self._csv = open(self._csv_path, "w", newline="")
+        self._csv_writer = None
+        self._tb = None
+        try:
+            from tensorboardX import SummaryWriter
+
+            self._tb = SummaryWriter(str(self.workdir / "tb"), purge_step=resume_epoch + 1 if resume_epoch else None)
+        except ImportError:  # TensorBoard output is optional; JSONL and CSV are always written
+            self._tb = None
+        for r in rows:
+            self._write_files(r)
+
+    def _flat(self, row: dict, seed: int) -> dict[str, Any]:
+        out = {"epoch": row["epoch"], "seed": seed}
+        out.update({k: v[seed] for k, v in row["metrics"].items()})
+        for key in ("score", "return"):
+            out[key] = row[key][seed] if key in row else ""
+        return out
+
+    def _write_files(self, row: dict) -> None:
+        self._jsonl.write(json.dumps(row) + "\n")
+        self._jsonl.flush()
+        flats = [self._flat(row, s) for s in range(self.num_seeds)]
+        if self._csv_writer is None:
+            self._csv_writer = csv.DictWriter(self._csv, fieldnames=list(flats[0]))
+            self._csv_writer.writeheader()
+        self._csv_writer.writerows(flats)
+        self._csv.flush()
+
+    def write(self, row: dict) -> None:
+        self._write_files(row)
+        if self._tb is not None:
+            for s, flat in enumerate(self._flat(row, s) for s in range(self.num_seeds)):
+                for k, v in flat.items():
+                    if k not in ("epoch", "seed") and v != "":
+                        self._tb.add_scalar(f"seed_{s}/{k}", float(v), row["epoch"])
+
+    def close(self) -> None:
+        self._jsonl.close()
+        self._csv.close()
+        if self._tb is not None:
+            self._tb.close()
+
+
+def plot_learning_curves(history: list[dict], summary: dict, path: pathlib.Path) -> pathlib.Path | None:
+    """Normalised score per seed over epochs, with the final last-k window; PNG."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    fig, ax = plt.subplots(figsize=(6, 4))
+    scored = [h for h in history if "score" in h]
+    k = summary["last_k"]
+    window = np.asarray(summary["last_k_score_per_epoch"])  # [K, S]
+    window_epochs = np.arange(summary["epochs"] - k + 1, summary["epochs"] + 1)
+    for s in range(summary["num_seeds"]):
+        xs = [h["epoch"] for h in scored] + window_epochs.tolist()
+        ys = [h["score"][s] for h in scored] + window[:, s].tolist()
+        ax.plot(xs, ys, marker=".", lw=1, label=f"seed {s}")
+    ax.axvspan(window_epochs[0] - 0.5, window_epochs[-1] + 0.5, color="grey", alpha=0.15,
+               label=f"last {k}: {summary['last_k_score_mean']:.1f} ± {summary['last_k_score_std']:.1f}")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("D4RL-normalised score")
+    name = f"{summary['algo']}{'+COCOA' if summary['cocoa'] else ''} on {summary['task']}"
+    ax.set_title(name)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

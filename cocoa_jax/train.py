@@ -1,0 +1,383 @@
+"""The vmapped offline-RL trainer: S seeds of one algorithm, one compiled program per epoch.
+
+Data flow::
+
+    task / file ──► RawDataset ──► Transitions (the algorithm's convention) ──► device Batch
+                                 └► Transitions (stored_next) ──► fit_cocoa ──► CocoaState [S]   (+COCOA)
+    init [S] ──► epoch: jit(vmap_S(scan_steps(sample ► update))) ──► snapshots / evaluation ──► logs, ckpt
+
+* One seed axis, leading, on every state leaf. Seed i's randomness is ``fold_in(seed_key_i, epoch)``,
+  so a run resumed from a checkpoint continues to exactly the results of an uninterrupted run.
+* Evaluation runs in MJX, batched over seeds × episodes: a sparse learning curve every
+  ``eval_every`` epochs, and the paper's metric — the mean over the last ``last_k`` epochs — by
+  keeping those epochs' actor parameters and evaluating them together in one call at the end.
+* Orbax checkpoints every ``checkpoint_every`` epochs and at the end (atomic); logs are per-seed
+  JSONL/CSV and TensorBoard, with the resolved config saved next to them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import logging
+import math
+import pathlib
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cocoa_jax import algos, data as data_lib
+from cocoa_jax.cocoa.anchors import precompute_dataset_anchors
+from cocoa_jax.cocoa.pipeline import CocoaPipelineConfig, fit_cocoa
+from cocoa_jax.run_io import CheckpointStore, RunLogger, atomic_write_json, plot_learning_curves
+
+log = logging.getLogger(__name__)
+
+
+EVAL_BACKENDS = ("auto", "mjx", "cpu")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """One training run of ``num_seeds`` seeds. Defaults follow OfflineRL-Kit's run scripts."""
+
+    algo: str = "iql"
+    task: str = "hopper-medium-v2"
+    cocoa: bool = False
+    num_seeds: int = 4
+    seed: int = 0
+    first_seed: int = 0  # index of this run's first seed (rerun seed i alone: num_seeds=1, first_seed=i)
+    epochs: int = 1000
+    steps_per_epoch: int = 1000
+    batch_size: int = 256
+    eval_episodes: int = 10
+    eval_every: int = 10  # learning-curve evaluation every this many epochs (before the final window)
+    last_k: int = 10  # the paper's score: mean over the last k epochs' evaluations
+    checkpoint_every: int = 10
+    precompute_anchors: bool = True  # +COCOA: anchors of all dataset s, s' once (same values as on the fly)
+    # Evaluation backend: "mjx" (batched on the accelerator), "cpu" (gymnasium's C MuJoCo in worker
+    # processes; much faster than MJX on a CPU-only machine), "auto" (mjx unless the backend is the CPU).
+    eval_backend: str = "auto"
+    solver_iterations: int | None = None  # MJX evaluation solver override (None: the XML's own)
+    ls_iterations: int | None = None
+    dataset: str | None = None  # an HDF5 file to use instead of resolving the task name
+    dataset_size: int | None = None  # size of a generated dataset (None: the recipe's default)
+    algo_overrides: tuple[tuple[str, Any], ...] = ()  # algorithm config fields, e.g. (("expectile", 0.8),)
+    cocoa_pipeline: CocoaPipelineConfig = CocoaPipelineConfig()
+
+    def __post_init__(self):
+        if self.eval_backend not in EVAL_BACKENDS:
+            raise ValueError(f"TrainConfig.eval_backend={self.eval_backend!r}: expected one of {EVAL_BACKENDS}")
+        if self.algo not in algos.ALGORITHMS:
+            raise ValueError(f"unknown algorithm {self.algo!r}: expected one of {list(algos.ALGORITHMS)}")
+        data_lib.parse_task(self.task)
+        for name in ("num_seeds", "epochs", "steps_per_epoch", "batch_size", "eval_episodes", "eval_every",
+                     "last_k", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+    def algo_config(self) -> algos.AlgoConfig:
+        overrides = dict(self.algo_overrides)
+        if self.algo == "iql":  # its cosine actor-LR schedule spans the run
+            overrides.setdefault("num_epochs", self.epochs)
+            overrides.setdefault("steps_per_epoch", self.steps_per_epoch)
+        return algos.paper_config(self.algo, self.task, cocoa=self.cocoa, **overrides)
+
+    def eval_epochs(self) -> list[int]:
+        """1-based epochs with a learning-curve evaluation (the last k are evaluated at the end)."""
+        window_start = self.epochs - min(self.last_k, self.epochs) + 1
+        return [e for e in range(self.eval_every, window_start, self.eval_every)]
+
+
+# --------------------------------------------------------------------------------------------------
+# Data
+# --------------------------------------------------------------------------------------------------
+
+
+def load_raw(cfg: TrainConfig) -> tuple[data_lib.RawDataset, str]:
+    """The task's per-step dataset and a line saying where it came from."""
+    task = data_lib.parse_task(cfg.task)
+    if cfg.dataset is not None:
+        return data_lib.load_task(task, path=cfg.dataset), f"dataset file {cfg.dataset} (from --dataset)"
+    from cocoa_jax.datasets.registry import get_dataset
+
+    path, source = get_dataset(task, size=cfg.dataset_size)
+    return data_lib.load_task(task, path=path), source
+
+
+def prepare_transitions(cfg: TrainConfig, raw: data_lib.RawDataset) -> tuple[data_lib.Transitions, dict]:
+    t = data_lib.qlearning_dataset(raw, data_lib.DEFAULT_CONVENTION[cfg.algo])
+    info = {"convention": t.convention, "transitions": len(t)}
+    if cfg.algo == "iql":  # IQL's MuJoCo reward scaling (offlinerlkit.md §4.2)
+        t, factor = data_lib.scale_rewards_by_return_range(t)
+        info["reward_scale"] = factor
+    return t, info
+
+
+# --------------------------------------------------------------------------------------------------
+# The compiled epoch
+# --------------------------------------------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=16)
+def _algorithm(name: str, obs_dim: int, act_dim: int, config: algos.AlgoConfig) -> algos.Algorithm:
+    """One Algorithm (and so one set of compiled programs) per configuration and process."""
+    return algos.make_algorithm(name, obs_dim, act_dim, config=config)
+
+
+@functools.lru_cache(maxsize=16)
+def make_epoch_fn(algo: algos.Algorithm, steps: int, batch_size: int, with_anchors: bool):
+    """``epoch(states[S], data, anchors[S] | None, keys[S]) -> (states, mean metrics[S])``, jitted."""
+
+    def one_seed(state, data: data_lib.Batch, anchors, key):
+        n = data.observations.shape[0]
+
+        def body(st, k):
+            k_idx, k_up = jax.random.split(k)
+            idx = jax.random.randint(k_idx, (batch_size,), 0, n)
+            b = jax.tree.map(lambda x: x[idx], data)
+            if with_anchors:
+                anc, nxt = anchors.take(idx)
+                b = algos.AnchoredBatch(b.observations, b.actions, b.rewards, b.next_observations,
+                                        b.terminals, anc, nxt)
+            return algo.update(st, b, k_up)
+
+        state, metrics = jax.lax.scan(body, state, jax.random.split(key, steps))
+        return state, jax.tree.map(jnp.mean, metrics)
+
+    anchors_axis = 0 if with_anchors else None
+    return jax.jit(jax.vmap(one_seed, in_axes=(0, None, anchors_axis, 0)), donate_argnums=0)
+
+
+def _epoch_keys(seed_keys: jax.Array, epoch: int) -> jax.Array:
+    return jax.vmap(jax.random.fold_in, in_axes=(0, None))(seed_keys, epoch)
+
+
+# --------------------------------------------------------------------------------------------------
+# The run
+# --------------------------------------------------------------------------------------------------
+
+
+def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = True,
+          stop_after: int | None = None) -> dict[str, Any]:
+    """Train (or resume) a run in ``workdir``; returns the summary (also written to summary.json).
+
+    ``stop_after``: return after this many epochs of this call (the run stays resumable) — to fit a
+    long run into limited time slots, and for the kill/resume test.
+    """
+    workdir = pathlib.Path(workdir).expanduser()
+    workdir.mkdir(parents=True, exist_ok=True)
+    task = data_lib.parse_task(cfg.task)
+    algo_cfg = cfg.algo_config()
+    timings: dict[str, float] = {"compile_s": 0.0, "train_s": 0.0, "eval_s": 0.0, "cocoa_fit_s": 0.0}
+
+    raw, source = load_raw(cfg)
+    log.info("data: %s", source)
+    transitions, data_info = prepare_transitions(cfg, raw)
+    data_info["source"] = source
+    obs_dim, act_dim = transitions.observations.shape[1], transitions.actions.shape[1]
+    device_data = data_lib.to_device(transitions)
+
+    # Seed i's init and training keys depend only on (cfg.seed, first_seed + i), so any seed can be
+    # rerun alone (num_seeds=1, first_seed=i) and gives the same training results.
+    root = jax.random.key(cfg.seed)
+    seed_roots = jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.arange(cfg.num_seeds) + cfg.first_seed)
+    init_keys = jax.vmap(lambda k: jax.random.fold_in(k, 0))(seed_roots)
+    seed_keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(seed_roots)
+    k_eval, k_cocoa = jax.random.split(jax.random.fold_in(root, 2**31 - 1))  # shared by all seeds
+
+    store = CheckpointStore(workdir / "checkpoints")
+    cocoa_state, cocoa_info = None, {}
+    if cfg.cocoa:
+        t0 = time.perf_counter()
+        cocoa_state, cocoa_info = _cocoa_models(cfg, raw, k_cocoa, store, progress)
+        timings["cocoa_fit_s"] = time.perf_counter() - t0
+
+    algo = _algorithm(cfg.algo, obs_dim, act_dim, algo_cfg)
+    states = jax.jit(jax.vmap(algo.init))(init_keys, cocoa_state)
+    anchors = None
+    if cfg.cocoa and cfg.precompute_anchors:
+        anchor_fn = algos.default_anchor_fn(algo_cfg, act_dim)
+        anchors = jax.jit(jax.vmap(lambda s: precompute_dataset_anchors(
+            anchor_fn, s, device_data.observations, device_data.next_observations)))(cocoa_state)
+    epoch_fn = make_epoch_fn(algo, cfg.steps_per_epoch, cfg.batch_size, anchors is not None)
+
+    run_eval = _evaluator(cfg, task, _policy_apply(algo))
+    last_k = min(cfg.last_k, cfg.epochs)
+    snapshots = jax.tree.map(lambda x: jnp.zeros((last_k,) + x.shape, x.dtype), algo.policy_params(states).actor)
+    eval_epochs = set(cfg.eval_epochs())
+
+    # Resume: the checkpoint holds states, snapshots and the epoch; logs are cut back to it.
+    start_epoch, history = 0, []
+    restored = store.restore_latest({"states": states, "snapshots": snapshots})
+    if restored is not None:
+        tree, meta = restored
+        states, snapshots = tree["states"], tree["snapshots"]
+        start_epoch, history = meta["epoch"], meta["history"]
+        log.info("resumed from epoch %d", start_epoch)
+
+    config_record = {"train": _jsonable(dataclasses.asdict(cfg)), "algo": _jsonable(dataclasses.asdict(algo_cfg)),
+                     "data": data_info, "cocoa": cocoa_info, "backend": jax.default_backend(),
+                     "devices": [str(d) for d in jax.devices()]}
+    atomic_write_json(workdir / "config.json", config_record)
+    logger = RunLogger(workdir, cfg.num_seeds, resume_epoch=start_epoch)
+
+    end_epoch = cfg.epochs if stop_after is None else min(cfg.epochs, start_epoch + stop_after)
+    bar = _progress(progress, cfg.epochs, start_epoch, f"{cfg.algo}{'+cocoa' if cfg.cocoa else ''} {cfg.task}")
+    try:
+        for epoch in range(start_epoch + 1, end_epoch + 1):
+            t0 = time.perf_counter()
+            states, metrics = epoch_fn(states, device_data, anchors, _epoch_keys(seed_keys, epoch))
+            metrics = jax.device_get(metrics)
+            dt = time.perf_counter() - t0
+            timings["compile_s" if epoch == start_epoch + 1 else "train_s"] += dt
+
+            slot = epoch - (cfg.epochs - last_k) - 1  # position in the last-k window, if inside it
+            if slot >= 0:
+                actor = algo.policy_params(states).actor
+                snapshots = jax.tree.map(lambda buf, x: buf.at[slot].set(x), snapshots, actor)
+            row = {"epoch": epoch, "metrics": {k: np.asarray(v).tolist() for k, v in metrics.items()}}
+            if epoch in eval_epochs:
+                t0 = time.perf_counter()
+                returns, scores = run_eval(algo.policy_params(states), jax.random.fold_in(k_eval, epoch), 1)
+                timings["eval_s"] += time.perf_counter() - t0
+                row["score"] = scores.mean(-1).tolist()
+                row["return"] = returns.mean(-1).tolist()
+            history.append(row)
+            logger.write(row)
+            if bar is not None:
+                bar.update(1)
+                post = {"loss": f"{_headline(metrics):.3g}"}
+                scored = [h for h in history if "score" in h]
+                if scored:
+                    post["score"] = f"{np.mean(scored[-1]['score']):.1f}"
+                bar.set_postfix(post)
+            if epoch % cfg.checkpoint_every == 0 or epoch == cfg.epochs:
+                store.save(epoch, {"states": states, "snapshots": snapshots}, {"epoch": epoch, "history": history})
+    finally:
+        if bar is not None:
+            bar.close()
+        logger.close()
+
+    if end_epoch < cfg.epochs:
+        if end_epoch % cfg.checkpoint_every:
+            store.save(end_epoch, {"states": states, "snapshots": snapshots}, {"epoch": end_epoch, "history": history})
+        return {"complete": False, "epoch": end_epoch, "workdir": str(workdir)}
+
+    # The paper's metric: the last k epochs' policies, evaluated together in one call.
+    t0 = time.perf_counter()
+    pp = algo.policy_params(states)
+    stacked = algos.PolicyParams(actor=snapshots, cocoa=jax.tree.map(
+        lambda x: jnp.broadcast_to(x, (last_k,) + x.shape), pp.cocoa))
+    _, last_scores = run_eval(stacked, jax.random.fold_in(k_eval, cfg.epochs + 1), 2)  # [K, S, E]
+    timings["eval_s"] += time.perf_counter() - t0
+    per_seed = last_scores.mean(axis=(0, 2))
+    summary = {
+        "complete": True,
+        "algo": cfg.algo, "cocoa": cfg.cocoa, "task": cfg.task, "num_seeds": cfg.num_seeds,
+        "epochs": cfg.epochs, "steps_per_epoch": cfg.steps_per_epoch,
+        "last_k": last_k, "last_k_score_per_seed": per_seed.tolist(),
+        "last_k_score_mean": float(per_seed.mean()), "last_k_score_std": float(per_seed.std()),
+        "last_k_score_per_epoch": last_scores.mean(axis=2).tolist(),  # [K, S]
+        "data": data_info, "timings": timings,
+        "updates_per_s_per_seed": (cfg.steps_per_epoch * max(0, end_epoch - start_epoch - 1) / timings["train_s"]
+                                   if timings["train_s"] > 0 else None),
+        "workdir": str(workdir),
+    }
+    atomic_write_json(workdir / "summary.json", summary)
+    plot_learning_curves(history, summary, workdir / "learning_curve.png")
+    return summary
+
+
+def _cocoa_models(cfg: TrainConfig, raw, key, store: CheckpointStore, progress: bool):
+    """Fit (or restore) the frozen COCOA models; they are saved once so a resumed run skips this."""
+    stored = data_lib.qlearning_dataset(raw, "stored_next")
+    arrays = {"observations": stored.observations, "actions": stored.actions,
+              "next_observations": stored.next_observations, "rewards": stored.rewards}
+    cached = store.restore_named("cocoa_models", _cocoa_template(cfg, stored))
+    if cached is not None:
+        return cached
+    cocoa_state, info = fit_cocoa(arrays, key, cfg.num_seeds, cfg.cocoa_pipeline, progress=progress)
+    store.save_named("cocoa_models", cocoa_state, info)
+    return cocoa_state, info
+
+
+def _cocoa_template(cfg: TrainConfig, t: data_lib.Transitions):
+    """Shapes of the [S]-stacked CocoaState that ``fit_cocoa`` returns (to restore it)."""
+    from cocoa_jax import dynamics
+    from cocoa_jax.cocoa.anchors import CocoaState
+
+    obs_dim, act_dim = t.observations.shape[1], t.actions.shape[1]
+    fcfg = cfg.cocoa_pipeline.forward_config(obs_dim, act_dim)
+    seeker = cfg.cocoa_pipeline.seeker.network(act_dim)
+
+    def one(k):
+        return CocoaState(seeker.init(k, jnp.zeros((1, obs_dim))), dynamics.init_model(k, fcfg))
+
+    return jax.eval_shape(jax.vmap(one), jax.random.split(jax.random.key(0), cfg.num_seeds))
+
+
+def _evaluator(cfg: TrainConfig, task: data_lib.Task, policy_apply):
+    """``run_eval(policy_params, key, batch_ndim) -> (returns, scores)`` as numpy ``[*lead, E]``."""
+    backend = cfg.eval_backend
+    if backend == "auto":
+        backend = "cpu" if jax.default_backend() == "cpu" else "mjx"
+    if backend == "cpu":
+        from cocoa_jax.envs.cpu import evaluate_cpu
+
+        def run_cpu(pp, key, batch_ndim):
+            out = evaluate_cpu(task.env_name, policy_apply, pp, key, cfg.eval_episodes,
+                               version=task.env_version, batch_ndim=batch_ndim)
+            return np.asarray(out["returns"]), np.asarray(out["scores"])
+
+        return run_cpu
+
+    from cocoa_jax import envs
+    from cocoa_jax.evaluation import evaluate
+
+    env = envs.make(task.env_name, task.env_version, solver_iterations=cfg.solver_iterations,
+                    ls_iterations=cfg.ls_iterations)
+
+    def run_mjx(pp, key, batch_ndim):
+        res = evaluate(env, policy_apply, pp, key, cfg.eval_episodes, batch_ndim=batch_ndim)
+        return np.asarray(res.returns), np.asarray(res.scores)
+
+    return run_mjx
+
+
+@functools.lru_cache(maxsize=16)
+def _policy_apply(algo: algos.Algorithm):
+    def policy_apply(pp, obs, key):
+        return algo.act(pp, obs, key, key is None)
+
+    return policy_apply
+
+
+def _headline(metrics: dict) -> float:
+    for name in ("critic_loss", "q1_loss", "actor_loss", "bc_loss", "loss"):
+        if name in metrics:
+            return float(np.mean(metrics[name]))
+    return float(np.mean(next(iter(metrics.values())))) if metrics else math.nan
+
+
+def _progress(enabled: bool, total: int, initial: int, desc: str):
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, unit="epoch", dynamic_ncols=True)
+
+
+def _jsonable(x):
+    if dataclasses.is_dataclass(x):
+        return _jsonable(dataclasses.asdict(x))
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.generic,)):
+        return x.item()
+    return x if isinstance(x, (int, float, str, bool, type(None))) else repr(x)

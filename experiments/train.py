@@ -1,0 +1,109 @@
+"""Train BC / CQL / IQL, alone or +COCOA, for several seeds at once (one compiled program).
+
+    python -m experiments.train --algo=iql --cocoa --task=hopper-medium-v2 --num_seeds=4 \
+        --workdir=runs/iql_cocoa_hopper_medium [--dataset=PATH]
+
+Rerunning the same command in the same --workdir resumes from its last checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+from absl import app, flags
+
+from cocoa_jax import algos
+from cocoa_jax.cocoa.pipeline import CocoaPipelineConfig
+
+FLAGS = flags.FLAGS
+flags.DEFINE_enum("algo", "iql", list(algos.ALGORITHMS), "Base algorithm.")
+flags.DEFINE_bool("cocoa", False, "Use COCOA (bilinear networks fed with anchor-seeking anchors).")
+flags.DEFINE_string("task", "hopper-medium-v2", "D4RL-style task name: <env>-<dataset kind>-<version>.")
+flags.DEFINE_string("dataset", None, "An HDF5 file in D4RL layout to use instead of resolving --task.")
+flags.DEFINE_integer("dataset_size", None, "Transitions of a generated dataset (default: the recipe's).")
+flags.DEFINE_string("workdir", None, "Run directory (checkpoints, logs, plot). Required.")
+flags.DEFINE_integer("num_seeds", 4, "Seeds trained side by side (vmapped).")
+flags.DEFINE_integer("seed", 0, "Root seed; seed i of the run is derived from it.")
+flags.DEFINE_integer("epochs", None, "Epochs (default: 200 for BC, 1000 otherwise, as the Kit).")
+flags.DEFINE_integer("steps_per_epoch", 1000, "Updates per epoch.")
+flags.DEFINE_integer("batch_size", 256, "Batch size per seed.")
+flags.DEFINE_integer("eval_episodes", 10, "Evaluation episodes per seed.")
+flags.DEFINE_integer("eval_every", 10, "Learning-curve evaluation interval in epochs.")
+flags.DEFINE_integer("last_k", 10, "The score is the mean over the last k epochs' evaluations.")
+flags.DEFINE_integer("checkpoint_every", 10, "Checkpoint interval in epochs.")
+flags.DEFINE_enum("eval_backend", "auto", ["auto", "mjx", "cpu"], "Evaluation simulator.")
+flags.DEFINE_integer("solver_iterations", None, "MJX solver iterations for evaluation (default: the XML's).")
+flags.DEFINE_integer("ls_iterations", None, "MJX line-search iterations for evaluation.")
+flags.DEFINE_bool("precompute_anchors", True, "+COCOA: compute anchors of all dataset states once.")
+flags.DEFINE_integer("anchor_horizon", None, "+COCOA anchor-seeking horizon h (default: the paper's).")
+flags.DEFINE_float("expectile", None, "IQL expectile tau (default 0.7, 0.6 with COCOA).")
+flags.DEFINE_float("temperature", None, "IQL beta / CQL temperature.")
+flags.DEFINE_float("cql_weight", None, "CQL alpha (conservative weight).")
+flags.DEFINE_float("actor_lr", None, "Actor learning rate.")
+flags.DEFINE_float("critic_lr", None, "Critic learning rate.")
+flags.DEFINE_integer("dynamics_max_epochs", None, "+COCOA: cap on dynamics epochs (default: early stop only).")
+flags.DEFINE_enum("matmul_precision", "default", ["default", "float32", "tensorfloat32", "bfloat16"],
+                  "jax_default_matmul_precision for training.")
+flags.DEFINE_integer("stop_after", None, "Return after this many epochs (resume later with the same command).")
+
+
+def build_config():
+    from cocoa_jax.train import TrainConfig
+
+    overrides = {}
+    for name in ("expectile", "temperature", "cql_weight", "actor_lr", "critic_lr", "anchor_horizon"):
+        value = getattr(FLAGS, name)
+        if value is not None:
+            field_names = {f.name for f in dataclasses.fields(algos.CONFIGS[FLAGS.algo])}
+            if name not in field_names:
+                raise app.UsageError(f"--{name} does not apply to --algo={FLAGS.algo}")
+            overrides[name] = value
+    epochs = FLAGS.epochs if FLAGS.epochs is not None else (200 if FLAGS.algo == "bc" else 1000)
+    return TrainConfig(
+        algo=FLAGS.algo, task=FLAGS.task, cocoa=FLAGS.cocoa, num_seeds=FLAGS.num_seeds, seed=FLAGS.seed,
+        epochs=epochs, steps_per_epoch=FLAGS.steps_per_epoch, batch_size=FLAGS.batch_size,
+        eval_episodes=FLAGS.eval_episodes, eval_every=FLAGS.eval_every, last_k=FLAGS.last_k,
+        checkpoint_every=FLAGS.checkpoint_every, eval_backend=FLAGS.eval_backend,
+        solver_iterations=FLAGS.solver_iterations, ls_iterations=FLAGS.ls_iterations,
+        precompute_anchors=FLAGS.precompute_anchors, dataset=FLAGS.dataset, dataset_size=FLAGS.dataset_size,
+        algo_overrides=tuple(sorted(overrides.items())),
+        cocoa_pipeline=CocoaPipelineConfig(dynamics_max_epochs=FLAGS.dynamics_max_epochs),
+    )
+
+
+def main(argv):
+    del argv
+    if FLAGS.workdir is None:
+        raise app.UsageError("--workdir is required")
+    import jax
+
+    if FLAGS.matmul_precision != "default":
+        jax.config.update("jax_default_matmul_precision", FLAGS.matmul_precision)
+    logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs every save at INFO
+    try:
+        cfg = build_config()
+    except ValueError as e:
+        raise app.UsageError(str(e)) from None
+    from cocoa_jax.train import train
+
+    summary = train(cfg, FLAGS.workdir, stop_after=FLAGS.stop_after)
+    if not summary["complete"]:
+        print(f"stopped at epoch {summary['epoch']}; rerun the same command to resume")
+        return
+    print(format_summary(summary))
+
+
+def format_summary(summary: dict) -> str:
+    name = f"{summary['algo']}{'+COCOA' if summary['cocoa'] else ''}"
+    lines = [f"{name} on {summary['task']}: last-{summary['last_k']} normalised score "
+             f"{summary['last_k_score_mean']:.1f} ± {summary['last_k_score_std']:.1f}"]
+    lines += [f"  seed {i}: {s:.1f}" for i, s in enumerate(summary["last_k_score_per_seed"])]
+    t = summary["timings"]
+    lines.append(f"  time: compile {t['compile_s']:.0f} s, train {t['train_s']:.0f} s, eval {t['eval_s']:.0f} s, "
+                 f"COCOA models {t['cocoa_fit_s']:.0f} s")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    app.run(main)

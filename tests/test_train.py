@@ -1,0 +1,107 @@
+"""The vmapped trainer: kill/resume equals an uninterrupted run; vmapped seeds equal seeds run alone."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from cocoa_jax import algos, data
+from cocoa_jax.networks import NetConfig
+from cocoa_jax.run_io import CheckpointStore
+from cocoa_jax.train import TrainConfig, train
+
+TINY_IQL = (("net", NetConfig(hidden_dims=(16, 16), init="orthogonal")),)
+
+
+@pytest.fixture(scope="module")
+def hopper_file(tmp_path_factory):
+    """A small hopper dataset in D4RL layout (random actions with a drift, so returns differ)."""
+    rng = np.random.default_rng(0)
+    n, ep = 600, 50
+    obs = rng.normal(size=(n, 11)).astype(np.float32)
+    next_obs = obs + 0.1 * rng.normal(size=(n, 11)).astype(np.float32)
+    obs[1:] = np.where((np.arange(1, n) % ep == 0)[:, None], obs[1:], next_obs[:-1])
+    timeouts = np.arange(n) % ep == ep - 1
+    path = tmp_path_factory.mktemp("data") / "hopper_medium-v2.hdf5"
+    data.write_d4rl_hdf5(path, {
+        "observations": obs, "next_observations": next_obs,
+        "actions": rng.uniform(-1, 1, size=(n, 3)).astype(np.float32),
+        "rewards": (rng.normal(size=n) + np.repeat(np.arange(n // ep), ep)).astype(np.float32),
+        "terminals": np.zeros(n, bool), "timeouts": timeouts,
+    }, {"env_name": "hopper"})
+    return path
+
+
+def _cfg(path, **kw):
+    base = dict(algo="iql", task="hopper-medium-v2", num_seeds=2, epochs=4, steps_per_epoch=5, batch_size=16,
+                eval_episodes=2, eval_every=2, last_k=1, checkpoint_every=2, eval_backend="cpu",
+                dataset=str(path), algo_overrides=TINY_IQL)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _rows(workdir):
+    return [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+
+
+def _final_states(cfg, workdir, act_dim=3, obs_dim=11):
+    algo = algos.make_algorithm(cfg.algo, obs_dim, act_dim, config=cfg.algo_config())
+    template = jax.eval_shape(jax.vmap(algo.init), jax.random.split(jax.random.key(0), cfg.num_seeds))
+    last_k = cfg.last_k
+    snaps = jax.eval_shape(lambda s: jax.tree.map(lambda x: jax.numpy.zeros((last_k,) + x.shape, x.dtype),
+                                                  algo.policy_params(s).actor), template)
+    tree, meta = CheckpointStore(workdir / "checkpoints").restore_latest({"states": template, "snapshots": snaps})
+    return tree["states"], meta
+
+
+def test_kill_and_resume_equals_straight_run(hopper_file, tmp_path):
+    cfg = _cfg(hopper_file)
+    straight = train(cfg, tmp_path / "straight", progress=False)
+    assert straight["complete"]
+
+    part = train(cfg, tmp_path / "resumed", progress=False, stop_after=3)  # "killed" after epoch 3
+    assert part == {"complete": False, "epoch": 3, "workdir": str(tmp_path / "resumed")}
+    assert [r["epoch"] for r in _rows(tmp_path / "resumed")] == [1, 2, 3]
+    resumed = train(cfg, tmp_path / "resumed", progress=False)
+
+    assert _rows(tmp_path / "resumed") == _rows(tmp_path / "straight")  # metrics, scores, every epoch
+    assert resumed["last_k_score_per_seed"] == straight["last_k_score_per_seed"]
+    a, _ = _final_states(cfg, tmp_path / "straight")
+    b, meta = _final_states(cfg, tmp_path / "resumed")
+    assert meta["epoch"] == 4
+    jax.tree.map(np.testing.assert_array_equal, a, b)
+    # The run wrote its artefacts.
+    for name in ("config.json", "summary.json", "metrics.csv", "learning_curve.png"):
+        assert (tmp_path / "straight" / name).is_file(), name
+    assert any((tmp_path / "straight" / "tb").iterdir())
+    rows = _rows(tmp_path / "straight")
+    assert "score" in rows[1] and "score" not in rows[0]  # eval_every=2; epoch 4 is the last-k window
+    assert len(rows[1]["score"]) == 2 and np.all(np.isfinite(rows[1]["metrics"]["value_loss"]))
+
+
+def test_vmapped_seeds_equal_seeds_run_alone(hopper_file, tmp_path):
+    cfg = _cfg(hopper_file, epochs=2, eval_every=100)
+    train(cfg, tmp_path / "both", progress=False)
+    both, _ = _final_states(cfg, tmp_path / "both")
+    rows = _rows(tmp_path / "both")
+    for i in range(2):
+        alone_cfg = _cfg(hopper_file, epochs=2, eval_every=100, num_seeds=1, first_seed=i)
+        train(alone_cfg, tmp_path / f"seed{i}", progress=False)
+        alone, _ = _final_states(alone_cfg, tmp_path / f"seed{i}")
+        jax.tree.map(lambda x, y: np.testing.assert_allclose(x[i], y[0], rtol=2e-5, atol=1e-6), both, alone)
+        for r_both, r_alone in zip(rows, _rows(tmp_path / f"seed{i}")):
+            for k, v in r_both["metrics"].items():
+                np.testing.assert_allclose(v[i], r_alone["metrics"][k][0], rtol=2e-5, atol=1e-6)
+
+
+def test_bad_config_and_mismatched_dataset(hopper_file, tmp_path):
+    with pytest.raises(ValueError, match="unknown algorithm 'sac'"):
+        TrainConfig(algo="sac")
+    with pytest.raises(ValueError, match="unknown task name"):
+        TrainConfig(task="hopper-mediumm-v2")
+    with pytest.raises(ValueError, match="eval_backend"):
+        TrainConfig(eval_backend="gpu")
+    # A hopper file given for a walker2d task: the loader names the key and the expected width.
+    with pytest.raises(data.DatasetError, match=r"'observations' has shape \(600, 11\), expected \(N, 17\)"):
+        train(_cfg(hopper_file, task="walker2d-medium-v2"), tmp_path / "bad", progress=False)
