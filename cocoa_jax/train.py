@@ -32,6 +32,7 @@ import numpy as np
 from cocoa_jax import algos, data as data_lib
 from cocoa_jax.cocoa.anchors import precompute_dataset_anchors
 from cocoa_jax.cocoa.pipeline import CocoaPipelineConfig, fit_cocoa
+from cocoa_jax.sharding import seed_sharding
 from cocoa_jax.run_io import CheckpointStore, RunLogger, atomic_write_json, plot_learning_curves
 
 log = logging.getLogger(__name__)
@@ -58,6 +59,7 @@ class TrainConfig:
     last_k: int = 10  # the paper's score: mean over the last k epochs' evaluations
     checkpoint_every: int = 10
     precompute_anchors: bool = True  # +COCOA: anchors of all dataset s, s' once (same values as on the fly)
+    shard_seeds: bool = True  # spread the seed axis over all local devices (no-op with one device)
     # Evaluation backend: "mjx" (batched on the accelerator), "cpu" (gymnasium's C MuJoCo in worker
     # processes; much faster than MJX on a CPU-only machine), "auto" (mjx unless the backend is the CPU).
     eval_backend: str = "auto"
@@ -179,14 +181,15 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     transitions, data_info = prepare_transitions(cfg, raw)
     data_info["source"] = source
     obs_dim, act_dim = transitions.observations.shape[1], transitions.actions.shape[1]
-    device_data = data_lib.to_device(transitions)
+    placement = seed_sharding(cfg.num_seeds, enabled=cfg.shard_seeds)
+    device_data = placement.replicated(data_lib.to_device(transitions))
 
     # Seed i's init and training keys depend only on (cfg.seed, first_seed + i), so any seed can be
     # rerun alone (num_seeds=1, first_seed=i) and gives the same training results.
     root = jax.random.key(cfg.seed)
     seed_roots = jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.arange(cfg.num_seeds) + cfg.first_seed)
     init_keys = jax.vmap(lambda k: jax.random.fold_in(k, 0))(seed_roots)
-    seed_keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(seed_roots)
+    seed_keys = placement.seeds(jax.vmap(lambda k: jax.random.fold_in(k, 1))(seed_roots))
     k_eval, k_cocoa = jax.random.split(jax.random.fold_in(root, 2**31 - 1))  # shared by all seeds
 
     store = CheckpointStore(workdir / "checkpoints")
@@ -194,10 +197,11 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     if cfg.cocoa:
         t0 = time.perf_counter()
         cocoa_state, cocoa_info = _cocoa_models(cfg, raw, k_cocoa, store, progress)
+        cocoa_state = placement.seeds(cocoa_state)
         timings["cocoa_fit_s"] = time.perf_counter() - t0
 
     algo = _algorithm(cfg.algo, obs_dim, act_dim, algo_cfg)
-    states = jax.jit(jax.vmap(algo.init))(init_keys, cocoa_state)
+    states = placement.seeds(jax.jit(jax.vmap(algo.init))(init_keys, cocoa_state))
     anchors = None
     if cfg.cocoa and cfg.precompute_anchors:
         anchor_fn = algos.default_anchor_fn(algo_cfg, act_dim)
@@ -215,13 +219,13 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     restored = store.restore_latest({"states": states, "snapshots": snapshots})
     if restored is not None:
         tree, meta = restored
-        states, snapshots = tree["states"], tree["snapshots"]
+        states, snapshots = placement.seeds(tree["states"]), tree["snapshots"]
         start_epoch, history = meta["epoch"], meta["history"]
         log.info("resumed from epoch %d", start_epoch)
 
     config_record = {"train": _jsonable(dataclasses.asdict(cfg)), "algo": _jsonable(dataclasses.asdict(algo_cfg)),
                      "data": data_info, "cocoa": cocoa_info, "backend": jax.default_backend(),
-                     "devices": [str(d) for d in jax.devices()]}
+                     "devices": [str(d) for d in jax.devices()], "seed_devices": placement.num_devices}
     atomic_write_json(workdir / "config.json", config_record)
     logger = RunLogger(workdir, cfg.num_seeds, resume_epoch=start_epoch)
 

@@ -1,0 +1,58 @@
+"""Seed axis sharded over 4 (simulated CPU) devices gives the per-seed results of the unsharded run."""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+
+from cocoa_jax import data
+
+SCRIPT = textwrap.dedent("""
+    import sys
+    import jax, numpy as np
+    from cocoa_jax.networks import NetConfig
+    from cocoa_jax.train import TrainConfig, train
+    from tests.test_train import _final_states
+
+    assert len(jax.devices()) == 4, jax.devices()
+    from cocoa_jax.sharding import seed_sharding
+    placed = seed_sharding(4).seeds(jax.numpy.arange(8.0).reshape(4, 2))
+    out = jax.jit(jax.vmap(lambda v: v * 2))(placed)  # a vmapped program keeps the seed partition
+    assert len(placed.sharding.device_set) == 4 and len(out.sharding.device_set) == 4
+    assert seed_sharding(6).num_devices == 2 and seed_sharding(1).num_devices == 1
+    path, out = sys.argv[1], sys.argv[2]
+    results = {}
+    for shard in (True, False):
+        cfg = TrainConfig(algo="iql", task="hopper-medium-v2", num_seeds=4, epochs=2, steps_per_epoch=5,
+                          batch_size=16, eval_every=100, last_k=1, eval_episodes=1, eval_backend="cpu",
+                          dataset=path, shard_seeds=shard,
+                          algo_overrides=(("net", NetConfig(hidden_dims=(16, 16), init="orthogonal")),))
+        train(cfg, f"{out}/shard{int(shard)}", progress=False)
+        results[shard], _ = _final_states(cfg, __import__("pathlib").Path(f"{out}/shard{int(shard)}"))
+    import json
+    cfg_rec = json.load(open(f"{out}/shard1/config.json"))
+    assert cfg_rec["seed_devices"] == 4, cfg_rec["seed_devices"]
+    assert json.load(open(f"{out}/shard0/config.json"))["seed_devices"] == 1
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=2e-5, atol=1e-6), results[True], results[False])
+    print("SHARDED_OK")
+""")
+
+
+def test_sharded_seeds_equal_unsharded(tmp_path):
+    rng = np.random.default_rng(0)
+    n = 400
+    obs = rng.normal(size=(n, 11)).astype(np.float32)
+    path = tmp_path / "hopper_medium-v2.hdf5"
+    data.write_d4rl_hdf5(path, {
+        "observations": obs, "next_observations": obs + 0.1,
+        "actions": rng.uniform(-1, 1, size=(n, 3)).astype(np.float32),
+        "rewards": rng.normal(size=n).astype(np.float32),
+        "terminals": np.zeros(n, bool), "timeouts": np.arange(n) % 50 == 49,
+    })
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    proc = subprocess.run([sys.executable, "-c", SCRIPT, str(path), str(tmp_path)], env=env, cwd=root,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0 and "SHARDED_OK" in proc.stdout, proc.stdout[-3000:] + proc.stderr[-3000:]
