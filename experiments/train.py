@@ -87,7 +87,12 @@ def main(argv):
         raise app.UsageError(str(e)) from None
     from cocoa_jax.train import train
 
-    summary = train(cfg, FLAGS.workdir, stop_after=FLAGS.stop_after)
+    from cocoa_jax.data import DatasetError
+
+    try:
+        summary = train(cfg, FLAGS.workdir, stop_after=FLAGS.stop_after)
+    except DatasetError as e:  # a bad or mismatched dataset: the message names file, key and expectation
+        raise SystemExit(f"error: {e}") from None
     if not summary["complete"]:
         print(f"stopped at epoch {summary['epoch']}; rerun the same command to resume")
         return
