@@ -131,6 +131,11 @@ def _algorithm(name: str, obs_dim: int, act_dim: int, config: algos.AlgoConfig) 
 
 
 @functools.lru_cache(maxsize=16)
+def _init_fn(algo: algos.Algorithm):
+    return jax.jit(jax.vmap(algo.init))
+
+
+@functools.lru_cache(maxsize=16)
 def make_epoch_fn(algo: algos.Algorithm, steps: int, batch_size: int, with_anchors: bool):
     """``epoch(states[S], data, anchors[S] | None, keys[S]) -> (states, mean metrics[S])``, jitted."""
 
@@ -201,7 +206,7 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
         timings["cocoa_fit_s"] = time.perf_counter() - t0
 
     algo = _algorithm(cfg.algo, obs_dim, act_dim, algo_cfg)
-    states = placement.seeds(jax.jit(jax.vmap(algo.init))(init_keys, cocoa_state))
+    states = placement.seeds(_init_fn(algo)(init_keys, cocoa_state))
     anchors = None
     if cfg.cocoa and cfg.precompute_anchors:
         anchor_fn = algos.default_anchor_fn(algo_cfg, act_dim)

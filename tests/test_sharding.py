@@ -25,10 +25,10 @@ SCRIPT = textwrap.dedent("""
     path, out = sys.argv[1], sys.argv[2]
     results = {}
     for shard in (True, False):
-        cfg = TrainConfig(algo="iql", task="hopper-medium-v2", num_seeds=4, epochs=2, steps_per_epoch=5,
+        cfg = TrainConfig(algo="bc", task="hopper-medium-v2", num_seeds=4, epochs=2, steps_per_epoch=5,
                           batch_size=16, eval_every=100, last_k=1, eval_episodes=1, eval_backend="cpu",
                           dataset=path, shard_seeds=shard,
-                          algo_overrides=(("net", NetConfig(hidden_dims=(16, 16), init="orthogonal")),))
+                          algo_overrides=(("net", NetConfig(hidden_dims=(16, 16))),))
         train(cfg, f"{out}/shard{int(shard)}", progress=False)
         results[shard], _ = _final_states(cfg, __import__("pathlib").Path(f"{out}/shard{int(shard)}"))
     import json

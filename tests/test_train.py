@@ -12,6 +12,7 @@ from cocoa_jax.run_io import CheckpointStore
 from cocoa_jax.train import TrainConfig, train
 
 TINY_IQL = (("net", NetConfig(hidden_dims=(16, 16), init="orthogonal")),)
+TINY_BC = (("net", NetConfig(hidden_dims=(16, 16))),)
 
 
 @pytest.fixture(scope="module")
@@ -81,12 +82,15 @@ def test_kill_and_resume_equals_straight_run(hopper_file, tmp_path):
 
 
 def test_vmapped_seeds_equal_seeds_run_alone(hopper_file, tmp_path):
-    cfg = _cfg(hopper_file, epochs=2, eval_every=100)
+    # BC: the trainer's seed handling is algorithm-independent and BC compiles fastest (the updates'
+    # own vmap-vs-single equality is tested per algorithm in test_algos_learning.py).
+    bc = dict(algo="bc", algo_overrides=TINY_BC)
+    cfg = _cfg(hopper_file, epochs=2, eval_every=100, **bc)
     train(cfg, tmp_path / "both", progress=False)
     both, _ = _final_states(cfg, tmp_path / "both")
     rows = _rows(tmp_path / "both")
     for i in range(2):
-        alone_cfg = _cfg(hopper_file, epochs=2, eval_every=100, num_seeds=1, first_seed=i)
+        alone_cfg = _cfg(hopper_file, epochs=2, eval_every=100, num_seeds=1, first_seed=i, **bc)
         train(alone_cfg, tmp_path / f"seed{i}", progress=False)
         alone, _ = _final_states(alone_cfg, tmp_path / f"seed{i}")
         jax.tree.map(lambda x, y: np.testing.assert_allclose(x[i], y[0], rtol=2e-5, atol=1e-6), both, alone)

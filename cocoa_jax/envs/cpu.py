@@ -12,6 +12,7 @@ from ``key``, so episodes are statistically, not bitwise, the same as the MJX on
 
 from __future__ import annotations
 
+import functools
 import math
 import multiprocessing as mp
 import os
@@ -114,6 +115,16 @@ class _InProcess:
         return self._reply
 
 
+@functools.partial(jax.jit, static_argnames=("policy_apply", "deterministic"))
+def _batched_act(policy_apply, deterministic, flat, obs, key, t):
+    """obs [N, E, obs_dim] -> actions [N, E, act_dim]; module-level so repeated evaluations reuse it."""
+    n, e = obs.shape[:2]
+    if deterministic:
+        return jax.vmap(lambda p, o: jax.vmap(lambda oo: policy_apply(p, oo, None))(o))(flat, obs)
+    keys = jax.random.split(jax.random.fold_in(key, t), (n, e))
+    return jax.vmap(lambda p, o, k: jax.vmap(lambda oo, kk: policy_apply(p, oo, kk))(o, k))(flat, obs, keys)
+
+
 def evaluate_cpu(name: str, policy_apply, params, key: jax.Array, num_episodes: int,
                  max_steps: int = 1000, *, version: str | None = None, batch_ndim: int = 1,
                  deterministic: bool = True, num_workers: int | None = None,
@@ -135,12 +146,8 @@ def evaluate_cpu(name: str, policy_apply, params, key: jax.Array, num_episodes: 
     seeds = np.asarray(jax.random.randint(key, (total,), 0, 2**31 - 1))
     chunks = np.array_split(np.arange(total), max(num_workers, 1))
 
-    @jax.jit
-    def act(obs, t):  # obs [N, E, obs_dim] -> [N, E, act_dim]
-        if deterministic:
-            return jax.vmap(lambda p, o: jax.vmap(lambda oo: policy_apply(p, oo, None))(o))(flat, obs)
-        keys = jax.random.split(jax.random.fold_in(key, t), (n, e))
-        return jax.vmap(lambda p, o, k: jax.vmap(lambda oo, kk: policy_apply(p, oo, kk))(o, k))(flat, obs, keys)
+    def act(obs, t):
+        return _batched_act(policy_apply, deterministic, flat, obs, key, t)
 
     pipes, procs = [], []
     if num_workers == 0:
