@@ -60,7 +60,7 @@ def main(argv):
         results.append((f"IQL{'+COCOA' if cocoa else ''}", summary))
 
     print(f"\n{task}: D4RL-normalised score, mean of the last {results[0][1]['last_k']} epochs' evaluations")
-    header = "| run | " + " | ".join(f"seed {i}" for i in range(FLAGS.num_seeds)) + " | mean ± std | train s | eval s |"
+    header = "| run | " + " | ".join(f"seed {i}" for i in range(FLAGS.num_seeds)) + " | mean ± std | train s (this call) | eval s |"
     print(header)
     print("|" + "---|" * (FLAGS.num_seeds + 4))
     for name, s in results:
