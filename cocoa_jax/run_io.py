@@ -9,6 +9,7 @@ logs equal those of an uninterrupted run.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import pathlib
@@ -61,7 +62,7 @@ class CheckpointStore:
         path = self.directory / name
         with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
             ckptr.save(path, args=ocp.args.Composite(tree=ocp.args.StandardSave(tree),
-                                                     meta=ocp.args.JsonSave(_jsonable(meta))), force=True)
+                                                     meta=ocp.args.JsonSave(jsonable(meta))), force=True)
 
     def restore_named(self, name: str, template: Any) -> tuple[Any, dict] | None:
         path = self.directory / name
@@ -79,16 +80,20 @@ def _abstract(template: Any) -> Any:
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype), template)
 
 
-def _jsonable(x: Any) -> Any:
+def jsonable(x: Any) -> Any:
+    """``x`` as plain JSON types: dataclasses and mappings to dicts, arrays to lists, numpy scalars to
+    Python ones; anything else JSON cannot hold (a callable, a custom object) becomes its repr."""
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return jsonable(dataclasses.asdict(x))
     if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
+        return {str(k): jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
+        return [jsonable(v) for v in x]
     if isinstance(x, np.ndarray):
         return x.tolist()
     if isinstance(x, np.generic):
         return x.item()
-    return x
+    return x if isinstance(x, (int, float, str, bool, type(None))) else repr(x)
 
 
 class RunLogger:

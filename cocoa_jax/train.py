@@ -33,7 +33,7 @@ from cocoa_jax import algos, data as data_lib
 from cocoa_jax.cocoa.anchors import precompute_dataset_anchors
 from cocoa_jax.cocoa.pipeline import CocoaPipelineConfig, fit_cocoa
 from cocoa_jax.sharding import seed_sharding
-from cocoa_jax.run_io import CheckpointStore, RunLogger, atomic_write_json, plot_learning_curves
+from cocoa_jax.run_io import CheckpointStore, RunLogger, atomic_write_json, jsonable, plot_learning_curves
 
 log = logging.getLogger(__name__)
 
@@ -228,7 +228,7 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
         start_epoch, history = meta["epoch"], meta["history"]
         log.info("resumed from epoch %d", start_epoch)
 
-    config_record = {"train": _jsonable(dataclasses.asdict(cfg)), "algo": _jsonable(dataclasses.asdict(algo_cfg)),
+    config_record = {"train": jsonable(cfg), "algo": jsonable(algo_cfg),
                      "data": data_info, "cocoa": cocoa_info, "backend": jax.default_backend(),
                      "devices": [str(d) for d in jax.devices()], "seed_devices": placement.num_devices}
     atomic_write_json(workdir / "config.json", config_record)
@@ -378,15 +378,3 @@ def _progress(enabled: bool, total: int, initial: int, desc: str):
     from tqdm.auto import tqdm
 
     return tqdm(total=total, initial=initial, desc=desc, unit="epoch", dynamic_ncols=True)
-
-
-def _jsonable(x):
-    if dataclasses.is_dataclass(x):
-        return _jsonable(dataclasses.asdict(x))
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.generic,)):
-        return x.item()
-    return x if isinstance(x, (int, float, str, bool, type(None))) else repr(x)

@@ -5,9 +5,7 @@ import subprocess
 import sys
 import textwrap
 
-import numpy as np
-
-from cocoa_jax import data
+from tests.test_train import write_tiny_hopper
 
 SCRIPT = textwrap.dedent("""
     import sys
@@ -41,16 +39,7 @@ SCRIPT = textwrap.dedent("""
 
 
 def test_sharded_seeds_equal_unsharded(tmp_path):
-    rng = np.random.default_rng(0)
-    n = 400
-    obs = rng.normal(size=(n, 11)).astype(np.float32)
-    path = tmp_path / "hopper_medium-v2.hdf5"
-    data.write_d4rl_hdf5(path, {
-        "observations": obs, "next_observations": obs + 0.1,
-        "actions": rng.uniform(-1, 1, size=(n, 3)).astype(np.float32),
-        "rewards": rng.normal(size=n).astype(np.float32),
-        "terminals": np.zeros(n, bool), "timeouts": np.arange(n) % 50 == 49,
-    })
+    path = write_tiny_hopper(tmp_path / "hopper_medium-v2.hdf5")
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     proc = subprocess.run([sys.executable, "-c", SCRIPT, str(path), str(tmp_path)], env=env, cwd=root,

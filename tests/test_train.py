@@ -15,8 +15,7 @@ TINY_IQL = (("net", NetConfig(hidden_dims=(16, 16), init="orthogonal")),)
 TINY_BC = (("net", NetConfig(hidden_dims=(16, 16))),)
 
 
-@pytest.fixture(scope="module")
-def hopper_file(tmp_path_factory):
+def write_tiny_hopper(path):
     """A small hopper dataset in D4RL layout (random actions with a drift, so returns differ)."""
     rng = np.random.default_rng(0)
     n, ep = 600, 50
@@ -24,7 +23,6 @@ def hopper_file(tmp_path_factory):
     next_obs = obs + 0.1 * rng.normal(size=(n, 11)).astype(np.float32)
     obs[1:] = np.where((np.arange(1, n) % ep == 0)[:, None], obs[1:], next_obs[:-1])
     timeouts = np.arange(n) % ep == ep - 1
-    path = tmp_path_factory.mktemp("data") / "hopper_medium-v2.hdf5"
     data.write_d4rl_hdf5(path, {
         "observations": obs, "next_observations": next_obs,
         "actions": rng.uniform(-1, 1, size=(n, 3)).astype(np.float32),
@@ -32,6 +30,11 @@ def hopper_file(tmp_path_factory):
         "terminals": np.zeros(n, bool), "timeouts": timeouts,
     }, {"env_name": "hopper"})
     return path
+
+
+@pytest.fixture(scope="module")
+def hopper_file(tmp_path_factory):
+    return write_tiny_hopper(tmp_path_factory.mktemp("data") / "hopper_medium-v2.hdf5")
 
 
 def _cfg(path, **kw):
