@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from typing import Any, Callable, NamedTuple, Sequence
 
 import flax.linen as nn
@@ -50,6 +51,7 @@ LN_EPS = 1e-5  # torch nn.LayerNorm default; flax's default is 1e-6
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # Kit TanhDiagGaussian hard clamp
 INITS = ("torch", "orthogonal", "flax")
 ACTOR_KINDS = ("tanh_gaussian", "gaussian", "deterministic")
+COMPUTE_DTYPES = ("float32", "bfloat16")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -80,10 +82,15 @@ def _inits(init: str, fan_in: int) -> tuple[Callable, Callable]:
 
 
 class Linear(nn.Module):
-    """Dense layer whose bias init may depend on fan_in (needed for torch-style init)."""
+    """Dense layer whose bias init may depend on fan_in (needed for torch-style init).
+
+    ``dtype``: compute dtype (None: the input's). Parameters stay float32 either way; with bfloat16 the
+    input and weights are cast and the matmul accumulates in float32 on the tensor cores.
+    """
 
     features: int
     init_scheme: str = "torch"
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
@@ -91,7 +98,11 @@ class Linear(nn.Module):
         k_init, b_init = _inits(self.init_scheme, fan_in)
         kernel = self.param("kernel", k_init, (fan_in, self.features))
         bias = self.param("bias", b_init, (self.features,))
-        return x @ kernel + bias
+        if self.dtype is None:
+            return x @ kernel + bias
+        # bf16 operands, float32 accumulation and bias, then back to the compute dtype.
+        y = jnp.matmul(x.astype(self.dtype), kernel.astype(self.dtype), preferred_element_type=jnp.float32)
+        return (y + bias).astype(self.dtype)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -110,17 +121,18 @@ class MLP(nn.Module):
     output_dim: int | None = None
     layernorm: bool = False
     init_scheme: str = "torch"
+    dtype: Any = None  # compute dtype of every layer (None: the input's); LayerNorm statistics stay float32
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
         for h in self.hidden_dims:
-            x = nn.relu(Linear(h, self.init_scheme)(x))
+            x = nn.relu(Linear(h, self.init_scheme, self.dtype)(x))
             if self.layernorm:
-                x = nn.LayerNorm(epsilon=LN_EPS)(x)
+                x = nn.LayerNorm(epsilon=LN_EPS, dtype=self.dtype)(x)
         if self.output_dim is not None:
-            x = Linear(self.output_dim, self.init_scheme)(x)
+            x = Linear(self.output_dim, self.init_scheme, self.dtype)(x)
             if self.layernorm:
-                x = nn.LayerNorm(epsilon=LN_EPS)(x)
+                x = nn.LayerNorm(epsilon=LN_EPS, dtype=self.dtype)(x)
         return x
 
 
@@ -135,16 +147,20 @@ class BilinearBlock(nn.Module):
     embedding_dim: int
     layernorm: bool = True
     init_scheme: str = "torch"
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, u: Array, v: Array) -> Array:
         t = self.tr_hidden_dims[-1]
         d = self.embedding_dim
-        f = MLP(self.tr_hidden_dims, t * d, self.layernorm, self.init_scheme, name="f")(u)
-        g = MLP(self.tr_hidden_dims, t * d, self.layernorm, self.init_scheme, name="g")(v)
+        f = MLP(self.tr_hidden_dims, t * d, self.layernorm, self.init_scheme, self.dtype, name="f")(u)
+        g = MLP(self.tr_hidden_dims, t * d, self.layernorm, self.init_scheme, self.dtype, name="g")(v)
         f = f.reshape(*f.shape[:-1], t, d)
         g = g.reshape(*g.shape[:-1], t, d)
-        return jnp.einsum("...td,...td->...t", f, g)
+        # Multiply-and-reduce rather than einsum: one fused elementwise pass over f and g, accumulated in
+        # float32. (A bf16 einsum here, under nn.vmap's critic ensemble, miscompiles on XLA:CPU in jax
+        # 0.11.2 and returns garbage; tests/test_networks.py checks the bf16 path under jit.)
+        return jnp.sum(f.astype(jnp.float32) * g.astype(jnp.float32), axis=-1)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -163,15 +179,41 @@ class NetConfig:
     tr_layernorm: bool = True  # LN inside f/g (reference --asp_layernorm, default True)
     layernorm: bool = False  # LN after each ReLU of the plain/post-bilinear MLP (reference --layernorm, default False)
     init: str = "torch"  # 'torch' U(±1/√fan_in) | 'orthogonal' (IQL, gain √2, zero bias) | 'flax'
+    # Compute dtype of the trunk (MLP and bilinear block): 'float32' (default, the reference's) or
+    # 'bfloat16' (mixed precision: float32 parameters, optimiser and heads; bf16 activations and
+    # matmuls with float32 accumulation; halves the memory traffic of CQL+COCOA's 8192-wide layers).
+    compute_dtype: str = "float32"
 
     def __post_init__(self):
         if self.init not in INITS:
             raise ValueError(f"NetConfig.init={self.init!r}: expected one of {INITS}")
+        if self.compute_dtype not in COMPUTE_DTYPES:
+            raise ValueError(f"NetConfig.compute_dtype={self.compute_dtype!r}: expected one of {COMPUTE_DTYPES}")
         if self.cocoa and (not self.tr_hidden_dims or self.embedding_dim < 1):
             raise ValueError(
                 "NetConfig with cocoa=True needs non-empty tr_hidden_dims and embedding_dim >= 1, got "
                 f"tr_hidden_dims={self.tr_hidden_dims}, embedding_dim={self.embedding_dim}"
             )
+
+
+CPU_BF16_XLA_FLAG = "--xla_cpu_experimental_ynn_fusion_type="
+
+
+def check_compute_dtype_backend(compute_dtype: str) -> None:
+    """bf16 trunks on XLA:CPU need ``XLA_FLAGS=--xla_cpu_experimental_ynn_fusion_type=``.
+
+    With jax 0.11.2, XLA:CPU's YNNPACK fusions miscompile chains of bf16 matmuls inside the vmapped
+    critic ensemble (outputs ~1e38, NaN losses; measured 2026-12-12). Disabling those fusions gives
+    correct results; the GPU backend is unaffected. Raise instead of training on garbage.
+    """
+    if compute_dtype == "float32" or jax.default_backend() != "cpu":
+        return
+    if CPU_BF16_XLA_FLAG not in os.environ.get("XLA_FLAGS", "").split():
+        raise ValueError(
+            f"NetConfig.compute_dtype={compute_dtype!r} on the CPU backend needs XLA_FLAGS={CPU_BF16_XLA_FLAG} "
+            "(set before jax starts): XLA:CPU's YNNPACK fusions miscompile bf16 matmul chains in jax 0.11.2. "
+            "Use compute_dtype='float32' on CPU, or set the flag."
+        )
 
 
 # Reference tables: offlinerlkit.md §0 (plain) and cocoa_reference.md §8 (COCOA: tr_hidden, d, post-MLP).
@@ -228,17 +270,21 @@ class Trunk(nn.Module):
     @nn.compact
     def __call__(self, obs: Array, action: Array | None = None, anchor: Array | None = None) -> Array:
         c = self.cfg
+        dt = None if c.compute_dtype == "float32" else jnp.dtype(c.compute_dtype)
+        if dt is not None:
+            check_compute_dtype_backend(c.compute_dtype)
         if not c.cocoa:
-            return MLP(c.hidden_dims, None, c.layernorm, c.init, name="mlp")(_cat(obs, action))
+            h = MLP(c.hidden_dims, None, c.layernorm, c.init, dt, name="mlp")(_cat(obs, action))
+            return h.astype(jnp.float32)  # heads (and so losses) in float32
         if anchor is None:
             raise ValueError(f"{self.__class__.__name__} built with cocoa=True needs anchor=, got None")
         if anchor.shape[-1] != obs.shape[-1]:
             raise ValueError(f"anchor feature size {anchor.shape[-1]} != obs feature size {obs.shape[-1]}")
         delta = obs - anchor
-        z = BilinearBlock(c.tr_hidden_dims, c.embedding_dim, c.tr_layernorm, c.init, name="bilinear")(
+        z = BilinearBlock(c.tr_hidden_dims, c.embedding_dim, c.tr_layernorm, c.init, dt, name="bilinear")(
             _cat(delta, action), _cat(jnp.broadcast_to(anchor, delta.shape), action)
         )
-        return MLP(c.hidden_dims, None, c.layernorm, c.init, name="mlp")(z)
+        return MLP(c.hidden_dims, None, c.layernorm, c.init, dt, name="mlp")(z).astype(jnp.float32)
 
 
 # --------------------------------------------------------------------------------------------------

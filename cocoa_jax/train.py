@@ -68,6 +68,7 @@ class TrainConfig:
     dataset: str | None = None  # an HDF5 file to use instead of resolving the task name
     dataset_size: int | None = None  # size of a generated dataset (None: the recipe's default)
     algo_overrides: tuple[tuple[str, Any], ...] = ()  # algorithm config fields, e.g. (("expectile", 0.8),)
+    compute_dtype: str = "float32"  # network trunks: "float32" (reference) | "bfloat16" (mixed precision)
     cocoa_pipeline: CocoaPipelineConfig = CocoaPipelineConfig()
 
     def __post_init__(self):
@@ -86,7 +87,10 @@ class TrainConfig:
         if self.algo == "iql":  # its cosine actor-LR schedule spans the run
             overrides.setdefault("num_epochs", self.epochs)
             overrides.setdefault("steps_per_epoch", self.steps_per_epoch)
-        return algos.paper_config(self.algo, self.task, cocoa=self.cocoa, **overrides)
+        cfg = algos.paper_config(self.algo, self.task, cocoa=self.cocoa, **overrides)
+        if self.compute_dtype != cfg.net_config().compute_dtype:
+            cfg = dataclasses.replace(cfg, net=dataclasses.replace(cfg.net_config(), compute_dtype=self.compute_dtype))
+        return cfg
 
     def eval_epochs(self) -> list[int]:
         """1-based epochs with a learning-curve evaluation (the last k are evaluated at the end)."""

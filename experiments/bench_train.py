@@ -17,6 +17,7 @@ GPU:        PYTHONPATH=/tmp/site:. python -m experiments.bench_train --out=/tmp/
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 
@@ -26,6 +27,7 @@ import numpy as np
 from absl import app, flags
 
 from cocoa_jax import algos
+from cocoa_jax.run_io import atomic_write_json
 from cocoa_jax.cocoa.anchor_seeker import SeekerConfig
 from cocoa_jax.cocoa.anchors import CocoaState, precompute_dataset_anchors
 from cocoa_jax.data.buffer import Batch
@@ -47,6 +49,8 @@ flags.DEFINE_enum("anchor_mode", "online", ["online", "precomputed"],
                   "online: anchors of s and s' computed in every update; precomputed: once for the dataset")
 flags.DEFINE_enum("precision", "float32", ["float32", "tensorfloat32", "bfloat16"],
                   "jax.default_matmul_precision for tracing and running")
+flags.DEFINE_enum("compute_dtype", "float32", ["float32", "bfloat16"],
+                  "network trunk compute dtype (NetConfig.compute_dtype; bfloat16 = mixed precision)")
 flags.DEFINE_integer("repeats", 3, "timed runs per config (best is reported)")
 flags.DEFINE_bool("tiny", False, "tiny networks and dynamics (CPU smoke run)")
 flags.DEFINE_string("out", "", "write results as JSON here")
@@ -57,12 +61,14 @@ flags.DEFINE_string("out", "", "write results as JSON here")
 # --------------------------------------------------------------------------------------------------
 
 
-def _config(name: str, cocoa: bool, tiny: bool, horizon: int):
+def _config(name: str, cocoa: bool, tiny: bool, horizon: int, compute_dtype: str = "float32"):
     over = {"cocoa": cocoa, "anchor_horizon": horizon}
     if tiny:
         init = "orthogonal" if name == "iql" else "torch"
         over["net"] = NetConfig(cocoa=cocoa, hidden_dims=(32, 32), tr_hidden_dims=(16,), embedding_dim=2, init=init)
-    return algos.make_config(name, **over)
+    cfg = algos.make_config(name, **over)
+    net = dataclasses.replace(cfg.net_config(), compute_dtype=compute_dtype)
+    return dataclasses.replace(cfg, net=net)
 
 
 def _cocoa_states(keys, obs_dim: int, act_dim: int, tiny: bool):
@@ -143,7 +149,7 @@ def bench_one(name: str, variant: str, num_seeds: int) -> dict:
     obs_dim, act_dim = DIMS[FLAGS.env]
     cocoa = variant == "cocoa"
     precomputed = cocoa and FLAGS.anchor_mode == "precomputed"
-    config = _config(name, cocoa, FLAGS.tiny, FLAGS.horizon)
+    config = _config(name, cocoa, FLAGS.tiny, FLAGS.horizon, FLAGS.compute_dtype)
     root = jax.random.PRNGKey(0)
     seed_keys = jax.random.split(root, num_seeds)
     data = _dataset(jax.random.fold_in(root, 1), FLAGS.dataset_size, obs_dim, act_dim)
@@ -188,7 +194,7 @@ def bench_one(name: str, variant: str, num_seeds: int) -> dict:
     row = {
         "algo": name, "variant": variant, "seeds": num_seeds, "env": FLAGS.env, "obs_dim": obs_dim,
         "act_dim": act_dim, "batch_size": FLAGS.batch_size, "updates": FLAGS.updates,
-        "precision": FLAGS.precision, "anchor_mode": FLAGS.anchor_mode if cocoa else None,
+        "precision": FLAGS.precision, "compute_dtype": FLAGS.compute_dtype, "anchor_mode": FLAGS.anchor_mode if cocoa else None,
         "horizon": FLAGS.horizon if cocoa else None, "tiny": FLAGS.tiny,
         "compile_s": compile_s, "precompute_anchors_s": precompute_s if precomputed else None,
         "run_s": best, "run_s_all": times,
@@ -200,6 +206,8 @@ def bench_one(name: str, variant: str, num_seeds: int) -> dict:
         "program_arg_mb": None if mem is None else mem.argument_size_in_bytes / 2**20,
         "peak_bytes_in_use_so_far": _peak_bytes(),
         "metrics_finite": finite,
+        # last update's metrics, seed-mean: compare precisions on the same data, keys and update count
+        "final_metrics": {k: float(np.mean(np.asarray(v))) for k, v in m.items()},
     }
     return row
 
@@ -237,7 +245,7 @@ def main(argv):
     seeds = [int(s) for s in FLAGS.seeds]
     dev = jax.devices()[0]
     print(f"device: {dev.platform} {dev.device_kind}  jax {jax.__version__}  env {FLAGS.env} {DIMS[FLAGS.env]}  "
-          f"batch {FLAGS.batch_size}  updates {FLAGS.updates}  precision {FLAGS.precision}  "
+          f"batch {FLAGS.batch_size}  updates {FLAGS.updates}  precision {FLAGS.precision}  dtype {FLAGS.compute_dtype}  "
           f"anchors {FLAGS.anchor_mode} h={FLAGS.horizon}  tiny={FLAGS.tiny}", flush=True)
     rows = []
     for name in FLAGS.algos:
@@ -250,18 +258,24 @@ def main(argv):
                     print(f"  FAILED {name} {variant} S={s}: {rows[-1]['error'][:200]}", flush=True)
                     continue
                 rows.append(row)
+                _write(rows, dev)  # after every row: a run stopped at its time limit keeps what it measured
                 print(f"  done {name} {variant} S={s}: {row['updates_per_s_total']:.1f} upd/s total, "
                       f"compile {row['compile_s']:.1f}s", flush=True)
     print()
     print_table(rows)
-    if FLAGS.out:
-        meta = {"device": f"{dev.platform} {dev.device_kind}", "jax": jax.__version__,
-                "flags": {k: FLAGS[k].value for k in ("algos", "variants", "seeds", "updates", "batch_size", "env",
-                                                      "dataset_size", "horizon", "anchor_mode", "precision",
-                                                      "repeats", "tiny")}}
-        with open(FLAGS.out, "w") as f:
-            json.dump({"meta": meta, "rows": rows}, f, indent=2)
+    if _write(rows, dev):
         print(f"wrote {FLAGS.out}")
+
+
+def _write(rows, dev) -> bool:
+    if not FLAGS.out:
+        return False
+    meta = {"device": f"{dev.platform} {dev.device_kind}", "jax": jax.__version__,
+            "flags": {k: FLAGS[k].value for k in ("algos", "variants", "seeds", "updates", "batch_size", "env",
+                                                  "dataset_size", "horizon", "anchor_mode", "precision",
+                                                  "compute_dtype", "repeats", "tiny")}}
+    atomic_write_json(FLAGS.out, {"meta": meta, "rows": rows})
+    return True
 
 
 if __name__ == "__main__":

@@ -45,6 +45,8 @@ flags.DEFINE_float("critic_lr", None, "Critic learning rate.")
 flags.DEFINE_integer("dynamics_max_epochs", None, "+COCOA: cap on dynamics epochs (default: early stop only).")
 flags.DEFINE_enum("matmul_precision", "default", ["default", "float32", "tensorfloat32", "bfloat16"],
                   "jax_default_matmul_precision for training.")
+flags.DEFINE_enum("compute_dtype", "float32", ["float32", "bfloat16"],
+                  "Network trunk compute dtype: float32 (reference) or bfloat16 (mixed precision; GPU).")
 flags.DEFINE_integer("stop_after", None, "Return after this many epochs (resume later with the same command).")
 
 
@@ -67,7 +69,7 @@ def build_config():
         checkpoint_every=FLAGS.checkpoint_every, eval_backend=FLAGS.eval_backend,
         solver_iterations=FLAGS.solver_iterations, ls_iterations=FLAGS.ls_iterations,
         precompute_anchors=FLAGS.precompute_anchors, dataset=FLAGS.dataset, dataset_size=FLAGS.dataset_size,
-        algo_overrides=tuple(sorted(overrides.items())),
+        algo_overrides=tuple(sorted(overrides.items())), compute_dtype=FLAGS.compute_dtype,
         cocoa_pipeline=CocoaPipelineConfig(dynamics_max_epochs=FLAGS.dynamics_max_epochs),
     )
 

@@ -214,3 +214,58 @@ def test_make_networks_per_algo():
     assert q.shape == (2, 4)
     with pytest.raises(ValueError, match="cocoa"):
         N.make_networks("mopo", 3, cocoa=True, config=N.NetConfig(cocoa=False))
+
+
+_BF16_SCRIPT = r"""
+import json, jax, jax.numpy as jnp
+from cocoa_jax import networks as N
+k = jax.random.PRNGKey(0)
+obs = jax.random.normal(k, (5, 11)); act = jax.random.uniform(k, (31, 5, 3), minval=-1, maxval=1); anc = 0.9 * obs
+out = {}
+for dt in ("float32", "bfloat16"):
+    cfg = N.NetConfig(cocoa=True, hidden_dims=(32, 32), tr_hidden_dims=(16,), embedding_dim=2, compute_dtype=dt)
+    c = N.make_critic(cfg, 2)
+    p = c.init(k, obs, act[0], anc)
+    q = jax.jit(c.apply)(p, obs, act, anc)
+    g = jax.jit(jax.grad(lambda p: c.apply(p, obs, act, anc).mean()))(p)
+    out[dt] = {"q": q.tolist(), "q_dtype": str(q.dtype),
+               "param_dtypes": sorted({str(x.dtype) for x in jax.tree.leaves(p)}),
+               "grad_dtypes": sorted({str(x.dtype) for x in jax.tree.leaves(g)}),
+               "grad_finite": all(bool(jnp.isfinite(x).all()) for x in jax.tree.leaves(g))}
+print(json.dumps(out))
+"""
+
+
+def test_bfloat16_trunk_matches_float32_and_keeps_float32_params():
+    """Mixed precision: same params (float32), outputs within bf16 rounding of the float32 network,
+    float32 grads. Runs in a subprocess with the XLA:CPU flag the bf16 path needs."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, XLA_FLAGS=N.CPU_BF16_XLA_FLAG, JAX_PLATFORMS="cpu")
+    res = subprocess.run([sys.executable, "-c", _BF16_SCRIPT], env=env, capture_output=True, text=True, timeout=300,
+                         cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert res.returncode == 0, res.stderr[-2000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    q32, q16 = np.array(out["float32"]["q"]), np.array(out["bfloat16"]["q"])
+    assert q16.shape == q32.shape == (2, 31, 5)
+    assert out["bfloat16"]["q_dtype"] == "float32"  # heads stay float32
+    assert out["bfloat16"]["param_dtypes"] == ["float32"] and out["bfloat16"]["grad_dtypes"] == ["float32"]
+    assert out["bfloat16"]["grad_finite"]
+    err = np.abs(q16 - q32).max()
+    assert 0 < err < 0.02 * max(1.0, np.abs(q32).max()), err  # bf16 rounding, not a different network
+
+
+def test_bfloat16_on_cpu_without_flag_is_a_clear_error():
+    import os
+
+    if N.CPU_BF16_XLA_FLAG in os.environ.get("XLA_FLAGS", "").split() or jax.default_backend() != "cpu":
+        pytest.skip("the flag is set (or not on CPU): nothing to refuse")
+    cfg = N.NetConfig(cocoa=True, hidden_dims=(8,), tr_hidden_dims=(4,), embedding_dim=2, compute_dtype="bfloat16")
+    obs = jnp.zeros((3, 4))
+    with pytest.raises(ValueError, match="xla_cpu_experimental_ynn_fusion_type"):
+        N.make_critic(cfg, 2).init(KEY, obs, jnp.zeros((3, 2)), obs)
+    with pytest.raises(ValueError, match="compute_dtype"):
+        N.NetConfig(compute_dtype="float16")
