@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import time
 
 import jax
@@ -51,6 +52,7 @@ flags.DEFINE_enum("precision", "float32", ["float32", "tensorfloat32", "bfloat16
                   "jax.default_matmul_precision for tracing and running")
 flags.DEFINE_enum("compute_dtype", "float32", ["float32", "bfloat16"],
                   "network trunk compute dtype (NetConfig.compute_dtype; bfloat16 = mixed precision)")
+flags.DEFINE_integer("unroll", 1, "lax.scan unroll factor of the update loop (fewer loop iterations per update)")
 flags.DEFINE_integer("repeats", 3, "timed runs per config (best is reported)")
 flags.DEFINE_bool("tiny", False, "tiny networks and dynamics (CPU smoke run)")
 flags.DEFINE_string("out", "", "write results as JSON here")
@@ -117,7 +119,7 @@ def _make_step(alg, batch_size: int, precomputed: bool):
 def _make_run(step, updates: int):
     def run(states, data, anchors, keys):  # keys [S]
         per_step = jax.vmap(lambda k: jax.random.split(k, updates), out_axes=1)(keys)  # [U, S]
-        states, m = jax.lax.scan(lambda s, ks: step(s, data, anchors, ks), states, per_step)
+        states, m = jax.lax.scan(lambda s, ks: step(s, data, anchors, ks), states, per_step, unroll=FLAGS.unroll)
         return states, jax.tree.map(lambda x: x[-1], m)  # last step's metrics only
 
     return jax.jit(run, donate_argnums=0)
@@ -194,7 +196,7 @@ def bench_one(name: str, variant: str, num_seeds: int) -> dict:
     row = {
         "algo": name, "variant": variant, "seeds": num_seeds, "env": FLAGS.env, "obs_dim": obs_dim,
         "act_dim": act_dim, "batch_size": FLAGS.batch_size, "updates": FLAGS.updates,
-        "precision": FLAGS.precision, "compute_dtype": FLAGS.compute_dtype, "anchor_mode": FLAGS.anchor_mode if cocoa else None,
+        "precision": FLAGS.precision, "compute_dtype": FLAGS.compute_dtype, "unroll": FLAGS.unroll, "anchor_mode": FLAGS.anchor_mode if cocoa else None,
         "horizon": FLAGS.horizon if cocoa else None, "tiny": FLAGS.tiny,
         "compile_s": compile_s, "precompute_anchors_s": precompute_s if precomputed else None,
         "run_s": best, "run_s_all": times,
@@ -271,9 +273,10 @@ def _write(rows, dev) -> bool:
     if not FLAGS.out:
         return False
     meta = {"device": f"{dev.platform} {dev.device_kind}", "jax": jax.__version__,
+            "xla_flags": os.environ.get("XLA_FLAGS", ""),
             "flags": {k: FLAGS[k].value for k in ("algos", "variants", "seeds", "updates", "batch_size", "env",
                                                   "dataset_size", "horizon", "anchor_mode", "precision",
-                                                  "compute_dtype", "repeats", "tiny")}}
+                                                  "compute_dtype", "unroll", "repeats", "tiny")}}
     atomic_write_json(FLAGS.out, {"meta": meta, "rows": rows})
     return True
 
