@@ -25,6 +25,7 @@ flags.DEFINE_integer("num_envs", 16, "C MuJoCo envs stepped together per dataset
 flags.DEFINE_string("out", None, "output folder (default: the cocoa_jax dataset cache)")
 flags.DEFINE_integer("workers", 1, "datasets generated in parallel processes")
 flags.DEFINE_bool("check", True, "run the replay check on every dataset")
+flags.DEFINE_string("policy_dir", None, "behaviour policies to collect with (default: the shipped ones)")
 flags.DEFINE_string("d4rl_dir", None, "folder of real D4RL files to summarise next to ours (optional)")
 
 
@@ -33,7 +34,7 @@ def _one(task):
 
     t0 = time.time()
     path, source = get_dataset(task, FLAGS.size, FLAGS.out, progress=FLAGS.workers == 1, seed=FLAGS.seed,
-                               num_envs=FLAGS.num_envs, prefer_d4rl=False)
+                               num_envs=FLAGS.num_envs, prefer_d4rl=False, policy_dir=FLAGS.policy_dir)
     row = {"task": task, "path": str(path), "source": source, "generate_s": round(time.time() - t0, 1)}
     row |= dataset_summary(path)
     if FLAGS.check:
@@ -60,13 +61,13 @@ def main(_):
             row["d4rl"] = dataset_summary(d4rl)
     out = pathlib.Path(FLAGS.out) if FLAGS.out else our_dataset_dir()
     (out / "dataset_table.json").write_text(json.dumps(rows, indent=1))
-    lines = ["| task | transitions | episodes | normalised return (mean ± std) | replay check | D4RL file |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| task | transitions | episodes | normalised return (mean ± std) | replay check | generate s | D4RL file |",
+             "|---|---|---|---|---|---|---|"]
     for r in rows:
         d = r.get("d4rl")
         ref = f"{d['transitions']} / {d['episodes']} / {d['normalized_mean']:.1f} ± {d['normalized_std']:.1f}" if d else "—"
         lines.append(f"| {r['task']} | {r['transitions']} | {r['episodes']} | {r['normalized_mean']:.1f} ± "
-                     f"{r['normalized_std']:.1f} | {'pass' if r.get('replay_check') else 'not run/failed'} | {ref} |")
+                     f"{r['normalized_std']:.1f} | {'pass' if r.get('replay_check') else 'not run/failed'} | {r['generate_s']} | {ref} |")
     (out / "dataset_table.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
