@@ -157,9 +157,8 @@ class BilinearBlock(nn.Module):
         g = MLP(self.tr_hidden_dims, t * d, self.layernorm, self.init_scheme, self.dtype, name="g")(v)
         f = f.reshape(*f.shape[:-1], t, d)
         g = g.reshape(*g.shape[:-1], t, d)
-        # Multiply-and-reduce rather than einsum: one fused elementwise pass over f and g, accumulated in
-        # float32. (A bf16 einsum here, under nn.vmap's critic ensemble, miscompiles on XLA:CPU in jax
-        # 0.11.2 and returns garbage; tests/test_networks.py checks the bf16 path under jit.)
+        # Multiply-and-reduce, accumulated in float32 (a d-wide contraction is no matmul worth the name;
+        # this is one fused elementwise pass over f and g, also for bf16 inputs).
         return jnp.sum(f.astype(jnp.float32) * g.astype(jnp.float32), axis=-1)
 
 
@@ -270,9 +269,8 @@ class Trunk(nn.Module):
     @nn.compact
     def __call__(self, obs: Array, action: Array | None = None, anchor: Array | None = None) -> Array:
         c = self.cfg
+        check_compute_dtype_backend(c.compute_dtype)
         dt = None if c.compute_dtype == "float32" else jnp.dtype(c.compute_dtype)
-        if dt is not None:
-            check_compute_dtype_backend(c.compute_dtype)
         if not c.cocoa:
             h = MLP(c.hidden_dims, None, c.layernorm, c.init, dt, name="mlp")(_cat(obs, action))
             return h.astype(jnp.float32)  # heads (and so losses) in float32

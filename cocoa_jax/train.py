@@ -88,9 +88,7 @@ class TrainConfig:
             overrides.setdefault("num_epochs", self.epochs)
             overrides.setdefault("steps_per_epoch", self.steps_per_epoch)
         cfg = algos.paper_config(self.algo, self.task, cocoa=self.cocoa, **overrides)
-        if self.compute_dtype != cfg.net_config().compute_dtype:
-            cfg = dataclasses.replace(cfg, net=dataclasses.replace(cfg.net_config(), compute_dtype=self.compute_dtype))
-        return cfg
+        return cfg.with_compute_dtype(self.compute_dtype)
 
     def eval_epochs(self) -> list[int]:
         """1-based epochs with a learning-curve evaluation (the last k are evaluated at the end)."""

@@ -17,8 +17,6 @@ GPU:        PYTHONPATH=/tmp/site:. python -m experiments.bench_train --out=/tmp/
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import os
 import time
 
@@ -68,9 +66,7 @@ def _config(name: str, cocoa: bool, tiny: bool, horizon: int, compute_dtype: str
     if tiny:
         init = "orthogonal" if name == "iql" else "torch"
         over["net"] = NetConfig(cocoa=cocoa, hidden_dims=(32, 32), tr_hidden_dims=(16,), embedding_dim=2, init=init)
-    cfg = algos.make_config(name, **over)
-    net = dataclasses.replace(cfg.net_config(), compute_dtype=compute_dtype)
-    return dataclasses.replace(cfg, net=net)
+    return algos.make_config(name, **over).with_compute_dtype(compute_dtype)
 
 
 def _cocoa_states(keys, obs_dim: int, act_dim: int, tiny: bool):

@@ -7,8 +7,6 @@ both settings, with no resets, so fallen bodies stay in contact-rich states. It 
 at which the observations differ and the max |obs| difference after 1, 10, 100 and all steps.
 """
 
-import json
-
 from absl import app, flags
 
 FLAGS = flags.FLAGS

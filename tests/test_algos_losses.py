@@ -171,15 +171,21 @@ def test_iql_expectile_loss_and_advantage_weights():
     np.testing.assert_allclose(_np(w), [1.0, math.exp(3.0), 100.0, math.exp(-3.0)], rtol=1e-5)  # e^6 ≈ 403 → 100
 
 
+def _first_update(module, config, n: int, obs_dim: int, act_dim: int, seed: int, reward: float):
+    """Fresh state, n random rows (next obs = obs, not terminal), one jitted update: (state, obs, act, metrics)."""
+    st = jax.jit(lambda k: module.init(k, config, obs_dim, act_dim))(jax.random.PRNGKey(0))
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(n, obs_dim)).astype(np.float32)
+    act = rng.uniform(-1, 1, (n, act_dim)).astype(np.float32)
+    b = Batch(jnp.asarray(obs), jnp.asarray(act), jnp.full(n, reward), jnp.asarray(obs), jnp.zeros(n))
+    _, m = jax.jit(module.make_update(config, act_dim))(st, b, jax.random.PRNGKey(0))
+    return st, obs, act, m
+
+
 def test_iql_update_losses_by_hand():
     """With fresh nets the target critics equal the online ones; check L_V and the actor's weights by hand."""
     config = algos.IQLConfig(net=TINY)
-    st = jax.jit(lambda k: iql.init(k, config, 2, 1))(jax.random.PRNGKey(0))
-    rng = np.random.default_rng(1)
-    obs = rng.normal(size=(5, 2)).astype(np.float32)
-    act = rng.uniform(-1, 1, (5, 1)).astype(np.float32)
-    b = Batch(jnp.asarray(obs), jnp.asarray(act), jnp.ones(5), jnp.asarray(obs), jnp.zeros(5))
-    _, m = jax.jit(iql.make_update(config, 1))(st, b, jax.random.PRNGKey(0))
+    st, obs, act, m = _first_update(iql, config, 5, 2, 1, seed=1, reward=1.0)
     q = np.minimum(_q_np(st.critic_target, 0, obs, act), _q_np(st.critic_target, 1, obs, act))
     pv = st.value.params["params"]
     v = _mlp_np([(_np(pv["trunk"]["mlp"]["Linear_0"]["kernel"]), _np(pv["trunk"]["mlp"]["Linear_0"]["bias"])),
@@ -191,12 +197,7 @@ def test_iql_update_losses_by_hand():
 
 def test_bc_mse_by_hand():
     config = algos.BCConfig(net=TINY)
-    st = jax.jit(lambda k: bc.init(k, config, 2, 2))(jax.random.PRNGKey(0))
-    rng = np.random.default_rng(2)
-    obs = rng.normal(size=(6, 2)).astype(np.float32)
-    act = rng.uniform(-1, 1, (6, 2)).astype(np.float32)
-    b = Batch(jnp.asarray(obs), jnp.asarray(act), jnp.zeros(6), jnp.asarray(obs), jnp.zeros(6))
-    _, m = jax.jit(bc.make_update(config, 2))(st, b, jax.random.PRNGKey(0))
+    st, obs, act, m = _first_update(bc, config, 6, 2, 2, seed=2, reward=0.0)
     p = st.actor.params["params"]
     pred = _mlp_np([(_np(p["trunk"]["mlp"]["Linear_0"]["kernel"]), _np(p["trunk"]["mlp"]["Linear_0"]["bias"])),
                     (_np(p["out"]["kernel"]), _np(p["out"]["bias"]))], obs, np.tanh)

@@ -61,6 +61,13 @@ class AlgoConfig:
     def net_config(self) -> NetConfig:
         return self.net if self.net is not None else network_defaults(self.algo_name, self.cocoa)
 
+    def with_compute_dtype(self, compute_dtype: str) -> "AlgoConfig":
+        """This config with its networks computing in ``compute_dtype`` (unchanged if they already do)."""
+        net = self.net_config()
+        if net.compute_dtype == compute_dtype:
+            return self
+        return dataclasses.replace(self, net=dataclasses.replace(net, compute_dtype=compute_dtype))
+
 
 # --------------------------------------------------------------------------------------------------
 # Train state and one SGD step
