@@ -9,8 +9,9 @@ For each env and solver setting ("default" = the XML's; "4:8" = 4 solver / 8 lin
   3. drift vs C MuJoCo: max |obs error| after k free-running steps from the same states with the
      same random actions, and the mean full-episode return (same policy) MJX vs C.
 
-GPU (one env per command keeps each under 10 min):
-  python -m experiments.bench_envs --envs halfcheetah --out bench_halfcheetah.json
+GPU (one env per command keeps each under 10 min; the evaluation rows come first, the reduced solver
+first because the XML's RK4 envs need ~100 s per 1000-step evaluation):
+  python -m experiments.bench_envs --envs hopper --solvers 4:8,default --out bench_hopper.json
 CPU smoke test:
   python -m experiments.bench_envs --envs halfcheetah --batch_sizes 8 --steps 5 --snapshots 1 --seeds 2 \
       --episodes 2 --eval_max_steps 20 --drift_lanes 2 --drift_steps 5 --out /tmp/b.json
@@ -39,7 +40,9 @@ flags.DEFINE_integer("snapshots", 10, "Policy snapshots P in the evaluation test
 flags.DEFINE_integer("seeds", 4, "Seeds S in the evaluation test.")
 flags.DEFINE_integer("episodes", 10, "Episodes E per snapshot and seed.")
 flags.DEFINE_integer("eval_max_steps", 1000, "Episode length in the evaluation test.")
-flags.DEFINE_bool("cpu_eval", True, "Also time the same evaluation on gymnasium's C envs.")
+PARTS = ("eval", "cpu_eval", "drift", "throughput")
+flags.DEFINE_list("parts", list(PARTS), "What to measure, in this order (eval/drift/throughput loop over --solvers; "
+                  "cpu_eval times the same evaluation on gymnasium's C envs).")
 flags.DEFINE_integer("cpu_workers", None, "Worker processes for the CPU path (default: all cores).")
 flags.DEFINE_integer("drift_lanes", 32, "Trajectories in the drift test.")
 flags.DEFINE_integer("drift_steps", 100, "Free-running steps in the drift test.")
@@ -140,53 +143,72 @@ def drift(name: str, tag: str) -> dict:
             "mean_abs_reward_err": float(np.abs(m_rew - c_rew).mean())}
 
 
+def _write(results: dict) -> None:
+    """Atomic JSON write after every row, so a run killed at its limit keeps what it measured."""
+    tmp = FLAGS.out + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(results, f, indent=2)
+    os.replace(tmp, FLAGS.out)
+
+
 def main(argv):
     del argv
+    unknown = set(FLAGS.parts) - set(PARTS)
+    if unknown:
+        raise app.UsageError(f"--parts: unknown {sorted(unknown)}; expected some of {list(PARTS)}")
     if FLAGS.cache_dir:
         jax.config.update("jax_compilation_cache_dir", FLAGS.cache_dir)
     results = {"device": str(jax.devices()[0]), "jax": jax.__version__, "envs": {}}
     for name in FLAGS.envs:
-        res = {"throughput": [], "eval": [], "drift": []}
-        for tag in FLAGS.solvers:
-            env = envs.make(name, **solver_kwargs(tag))
-            for b in FLAGS.batch_sizes:
-                row = throughput(env, int(b), FLAGS.steps) | {"solver": tag}
-                res["throughput"].append(row)
-                print(f"{name:12s} {tag:8s} batch {row['batch']:6d}: {row['env_steps_per_s']:12,.0f} env steps/s "
-                      f"({row['physics_steps_per_s']:12,.0f} physics steps/s)", flush=True)
-            row = eval_bench(name, tag)
-            res["eval"].append(row)
-            print(f"{name:12s} {tag:8s} eval {FLAGS.snapshots}x{FLAGS.seeds}x{FLAGS.episodes} x {FLAGS.eval_max_steps} steps: "
-                  f"{row['eval_s']:.2f} s (first call {row['first_call_s_incl_compile']:.1f} s); mean return "
-                  f"{row['mean_return']:.1f} ± {row['sem_return']:.1f}", flush=True)
-            row = drift(name, tag)
-            res["drift"].append(row)
-            print(f"{name:12s} {tag:8s} drift vs C: max |obs err| {row['max_obs_err_at']}", flush=True)
-        if FLAGS.cpu_eval:
-            row = cpu_eval_bench(name)
-            res["eval"].append(row)
-            print(f"{name:12s} CPU      eval same work on {row['workers']} procs: {row['eval_s']:.2f} s; mean return "
-                  f"{row['mean_return']:.1f} ± {row['sem_return']:.1f}", flush=True)
-        results["envs"][name] = res
-        with open(FLAGS.out, "w") as f:  # after every env, so a run cut short keeps what it measured
-            json.dump(results, f, indent=2)
+        res = results["envs"][name] = {"throughput": [], "eval": [], "drift": []}
+        for part in FLAGS.parts:
+            if part == "cpu_eval":
+                row = cpu_eval_bench(name)
+                res["eval"].append(row)
+                print(f"{name:12s} CPU      eval same work on {row['workers']} procs: {row['eval_s']:.2f} s; mean return "
+                      f"{row['mean_return']:.1f} ± {row['sem_return']:.1f}", flush=True)
+                _write(results)
+                continue
+            for tag in FLAGS.solvers:
+                if part == "eval":
+                    row = eval_bench(name, tag)
+                    res["eval"].append(row)
+                    print(f"{name:12s} {tag:8s} eval {FLAGS.snapshots}x{FLAGS.seeds}x{FLAGS.episodes} x "
+                          f"{FLAGS.eval_max_steps} steps: {row['eval_s']:.2f} s (first call "
+                          f"{row['first_call_s_incl_compile']:.1f} s); mean return {row['mean_return']:.1f} ± "
+                          f"{row['sem_return']:.1f}", flush=True)
+                    _write(results)
+                elif part == "drift":
+                    row = drift(name, tag)
+                    res["drift"].append(row)
+                    print(f"{name:12s} {tag:8s} drift vs C: max |obs err| {row['max_obs_err_at']}", flush=True)
+                    _write(results)
+                else:
+                    env = envs.make(name, **solver_kwargs(tag))
+                    for b in FLAGS.batch_sizes:
+                        row = throughput(env, int(b), FLAGS.steps) | {"solver": tag}
+                        res["throughput"].append(row)
+                        print(f"{name:12s} {tag:8s} batch {row['batch']:6d}: {row['env_steps_per_s']:12,.0f} env "
+                              f"steps/s ({row['physics_steps_per_s']:12,.0f} physics steps/s)", flush=True)
+                        _write(results)
 
     print("\n| env | solver | " + " | ".join(f"steps/s @{b}" for b in FLAGS.batch_sizes)
           + f" | eval s | mean return | obs err @{FLAGS.drift_steps} |")
     print("|---|---|" + "---|" * (len(FLAGS.batch_sizes) + 3))
     for name, res in results["envs"].items():
         for tag in FLAGS.solvers:
-            tp = [f"{r['env_steps_per_s']:,.0f}" for r in res["throughput"] if r["solver"] == tag]
-            ev = next(r for r in res["eval"] if r["solver"] == tag)
-            dr = next(r for r in res["drift"] if r["solver"] == tag)["max_obs_err_at"]
-            last = dr[max(dr, key=int)]
-            print(f"| {name} | {tag} | " + " | ".join(tp) + f" | {ev['eval_s']:.2f} | {ev['mean_return']:.1f} | {last:.2e} |")
+            tp = [f"{r['env_steps_per_s']:,.0f}" for r in res["throughput"] if r["solver"] == tag] or ["-"] * len(
+                FLAGS.batch_sizes)
+            ev = next((r for r in res["eval"] if r["solver"] == tag), None)
+            dr = next((r for r in res["drift"] if r["solver"] == tag), None)
+            ev_s = f"{ev['eval_s']:.2f} | {ev['mean_return']:.1f}" if ev else "- | -"
+            dr_s = f"{dr['max_obs_err_at'][max(dr['max_obs_err_at'], key=int)]:.2e}" if dr else "-"
+            print(f"| {name} | {tag} | " + " | ".join(tp) + f" | {ev_s} | {dr_s} |")
         for ev in res["eval"]:
             if ev["solver"].startswith("C MuJoCo"):
                 print(f"| {name} | C MuJoCo x{ev['workers']} procs | " + " | ".join("-" for _ in FLAGS.batch_sizes)
                       + f" | {ev['eval_s']:.2f} | {ev['mean_return']:.1f} | - |")
-    with open(FLAGS.out, "w") as f:
-        json.dump(results, f, indent=2)
+    _write(results)
     print(f"wrote {FLAGS.out}")
 
 
