@@ -39,6 +39,8 @@ flags.DEFINE_integer("steps", 100, "Env steps per throughput measurement.")
 flags.DEFINE_integer("snapshots", 10, "Policy snapshots P in the evaluation test.")
 flags.DEFINE_integer("seeds", 4, "Seeds S in the evaluation test.")
 flags.DEFINE_integer("episodes", 10, "Episodes E per snapshot and seed.")
+flags.DEFINE_integer("eval_repeats", 2, "Calls of the evaluation (first compiles; the last is timed). Its only "
+                     "argument is a key, so the second call does not retrace.")
 flags.DEFINE_integer("eval_max_steps", 1000, "Episode length in the evaluation test.")
 PARTS = ("eval", "cpu_eval", "drift", "throughput")
 flags.DEFINE_list("parts", list(PARTS), "What to measure, in this order (eval/drift/throughput loop over --solvers; "
@@ -93,7 +95,7 @@ def eval_bench(name: str, tag: str) -> dict:
     params = make_params(env)
     fn = lambda k: evaluation.evaluate(env, evaluation.tanh_gaussian_mlp_apply, params, k, FLAGS.episodes,
                                        batch_ndim=2).returns
-    dt, first, ret = timed(fn, jax.random.key(1))
+    dt, first, ret = timed(fn, jax.random.key(1), repeats=FLAGS.eval_repeats)
     ret = np.asarray(ret)
     return {"solver": tag, "episodes_total": int(ret.size), "eval_s": dt, "first_call_s_incl_compile": first,
             "mean_return": float(ret.mean()), "sem_return": float(ret.std(ddof=1) / np.sqrt(ret.size))}
