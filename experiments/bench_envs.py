@@ -19,7 +19,6 @@ CPU smoke test:
 
 from __future__ import annotations
 
-import json
 import os
 import time
 
@@ -30,6 +29,7 @@ from absl import app, flags
 
 from cocoa_jax import envs, evaluation
 from cocoa_jax.envs import cpu
+from cocoa_jax.run_io import atomic_write_json
 
 FLAGS = flags.FLAGS
 flags.DEFINE_list("envs", list(envs.ENV_NAMES), "Envs to benchmark.")
@@ -145,14 +145,6 @@ def drift(name: str, tag: str) -> dict:
             "mean_abs_reward_err": float(np.abs(m_rew - c_rew).mean())}
 
 
-def _write(results: dict) -> None:
-    """Atomic JSON write after every row, so a run killed at its limit keeps what it measured."""
-    tmp = FLAGS.out + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(results, f, indent=2)
-    os.replace(tmp, FLAGS.out)
-
-
 def main(argv):
     del argv
     unknown = set(FLAGS.parts) - set(PARTS)
@@ -169,7 +161,7 @@ def main(argv):
                 res["eval"].append(row)
                 print(f"{name:12s} CPU      eval same work on {row['workers']} procs: {row['eval_s']:.2f} s; mean return "
                       f"{row['mean_return']:.1f} ± {row['sem_return']:.1f}", flush=True)
-                _write(results)
+                atomic_write_json(FLAGS.out, results)  # after every row: a run killed at its limit keeps it
                 continue
             for tag in FLAGS.solvers:
                 if part == "eval":
@@ -179,12 +171,12 @@ def main(argv):
                           f"{FLAGS.eval_max_steps} steps: {row['eval_s']:.2f} s (first call "
                           f"{row['first_call_s_incl_compile']:.1f} s); mean return {row['mean_return']:.1f} ± "
                           f"{row['sem_return']:.1f}", flush=True)
-                    _write(results)
+                    atomic_write_json(FLAGS.out, results)
                 elif part == "drift":
                     row = drift(name, tag)
                     res["drift"].append(row)
                     print(f"{name:12s} {tag:8s} drift vs C: max |obs err| {row['max_obs_err_at']}", flush=True)
-                    _write(results)
+                    atomic_write_json(FLAGS.out, results)
                 else:
                     env = envs.make(name, **solver_kwargs(tag))
                     for b in FLAGS.batch_sizes:
@@ -192,7 +184,7 @@ def main(argv):
                         res["throughput"].append(row)
                         print(f"{name:12s} {tag:8s} batch {row['batch']:6d}: {row['env_steps_per_s']:12,.0f} env "
                               f"steps/s ({row['physics_steps_per_s']:12,.0f} physics steps/s)", flush=True)
-                        _write(results)
+                        atomic_write_json(FLAGS.out, results)
 
     print("\n| env | solver | " + " | ".join(f"steps/s @{b}" for b in FLAGS.batch_sizes)
           + f" | eval s | mean return | obs err @{FLAGS.drift_steps} |")
@@ -210,7 +202,7 @@ def main(argv):
             if ev["solver"].startswith("C MuJoCo"):
                 print(f"| {name} | C MuJoCo x{ev['workers']} procs | " + " | ".join("-" for _ in FLAGS.batch_sizes)
                       + f" | {ev['eval_s']:.2f} | {ev['mean_return']:.1f} | - |")
-    _write(results)
+    atomic_write_json(FLAGS.out, results)
     print(f"wrote {FLAGS.out}")
 
 
