@@ -99,6 +99,34 @@ def test_tiny_sac_run_learns_checkpoints_and_provenance(tmp_path):
     assert lines[-1]["eval_deterministic_mean"] > -3.0
 
 
+def _strip_wall(lines):
+    return [{k: v for k, v in line.items() if k != "wall_s"} for line in lines]
+
+
+def test_killed_sac_run_resumes_to_the_uninterrupted_result(tmp_path):
+    """Stop after 3 chunks (state saved every 2, so chunk 3 is recomputed), resume: same log, same actor."""
+    cfg = _tiny_cfg(eval_episodes=0)
+    straight = sac.train(cfg, tmp_path / "a", env=ToyEnv(10))
+    first = sac.train(cfg, tmp_path / "b", env=ToyEnv(10), state_every=2, stop_after=3)
+    assert first["checkpoint"] == 3 and len(sac.read_log(tmp_path / "b")) == 4
+    resumed = sac.train(cfg, tmp_path / "b", env=ToyEnv(10), state_every=2)
+    assert resumed["checkpoint"] == straight["checkpoint"] == 6
+    log_a, log_b = sac.read_log(tmp_path / "a"), sac.read_log(tmp_path / "b")
+    assert [l["checkpoint"] for l in log_b] == list(range(7))  # chunk 3's first line was cut, not doubled
+    assert _strip_wall(log_a) == _strip_wall(log_b)
+    for k in (3, 6):
+        a = np.load(tmp_path / "a" / "checkpoints" / f"ckpt_{k:04d}.npz")
+        b = np.load(tmp_path / "b" / "checkpoints" / f"ckpt_{k:04d}.npz")
+        for name in a.files:
+            np.testing.assert_array_equal(a[name], b[name], err_msg=f"ckpt {k} {name}")
+    # a finished run called again does no more work and returns its last line
+    again = sac.train(cfg, tmp_path / "b", env=ToyEnv(10), state_every=2)
+    assert _strip_wall([again]) == _strip_wall([log_a[-1]])
+    # other settings on the same directory: a clear error naming config.json and the field
+    with pytest.raises(ValueError, match=r"config\.json.*batch_size"):
+        sac.train(_tiny_cfg(eval_episodes=0, batch_size=32), tmp_path / "b", env=ToyEnv(10))
+
+
 def test_numpy_policy_matches_networks_tanh_gaussian():
     actor = networks.make_actor(networks.NetConfig(hidden_dims=(16, 16)), 3)
     params = actor.init(jax.random.key(0), jnp.zeros((1, 11)))

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import pathlib
 import time
 from typing import Any, Callable
@@ -34,6 +35,7 @@ from flax.training.train_state import TrainState
 from cocoa_jax import envs as envs_lib
 from cocoa_jax import networks
 from cocoa_jax.behavior import policy_io
+from cocoa_jax.run_io import CheckpointStore, atomic_write_text
 
 Array = jax.Array
 
@@ -344,18 +346,26 @@ def save_checkpoint(out: pathlib.Path, index: int, step: int, actor_params, cfg:
 
 
 def train(cfg: SACConfig, out_dir: str | pathlib.Path, log_fn: Callable[[dict], None] | None = None,
-          env: Any = None) -> dict:
-    """Run SAC; write ``out_dir/{config.json, train_log.jsonl, checkpoints/ckpt_XXXX.{npz,json}}``.
+          env: Any = None, *, state_every: int = 1, stop_after: int | None = None) -> dict:
+    """Run (or resume) SAC; write ``out_dir/{config.json, train_log.jsonl, checkpoints/ckpt_XXXX.{npz,json}}``.
 
     Checkpoint 0 is the initial actor (after the random warm-up); checkpoint k the actor after
     chunk k. Each log line holds the env step, chunk metrics, mean training-episode return,
     wall-clock, optional MJX eval returns, and ``buffer_histogram`` (rows held per producer:
     [random, ckpt 0, ckpt 1, ...]). Returns the last log line.
+
+    Resume: every ``state_every`` chunks (and after the last) the whole run state -- learner,
+    optimisers, vector env states, replay buffer -- goes to an orbax checkpoint in ``out_dir/state``.
+    Calling ``train`` again on the same directory with the same config continues after the newest
+    one, and since chunk k's keys depend only on (seed, k) the run ends exactly where an
+    uninterrupted one would (same backend). ``stop_after``: return after this many chunks of this call.
     """
     cfg.validate()
+    if state_every < 1:
+        raise ValueError(f"state_every={state_every} must be >= 1 (chunks between resumable states)")
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=1, sort_keys=True))
+    config_path, config_text = out / "config.json", json.dumps(dataclasses.asdict(cfg), indent=1, sort_keys=True)
     # env: any object with reset(key)/step(state, a) on one env, obs_dim, action_size, max_episode_steps
     # and State fields obs/reward/done/terminated (tests pass a toy env); default: the MJX env of cfg.
     env = make_env(cfg) if env is None else env
@@ -363,13 +373,32 @@ def train(cfg: SACConfig, out_dir: str | pathlib.Path, log_fn: Callable[[dict], 
     key = jax.random.key(cfg.seed)
     k_init, k_run, k_eval = jax.random.split(key, 3)
     run = init_run(cfg, env, nets, k_init)
-    warmup = make_chunk(cfg, env, nets, cfg.random_steps // cfg.num_envs, learn=False)
+    n_ckpt = cfg.num_chunks + 1
+    log_path = out / "train_log.jsonl"
+
+    store = CheckpointStore(out / "state", max_to_keep=1)
+    restored = store.restore_latest(run)
+    start, wall_offset = 0, 0.0
+    if restored is not None:
+        previous = json.loads(config_path.read_text()) if config_path.exists() else None
+        current = json.loads(config_text)
+        if previous != current:
+            diff = sorted(k for k in current if previous is None or previous.get(k) != current[k])
+            raise ValueError(f"{config_path}: the run in {out} was started with another SACConfig (differs in "
+                             f"{diff}); resume with the same settings or train into a new directory")
+        run, meta = restored
+        start, wall_offset = meta["checkpoint"] + 1, meta["wall_s"]
+        # Cut the log back to the restored state: chunks after it are recomputed, identically.
+        kept = [line for line in read_log(out) if line["checkpoint"] < start] if log_path.exists() else []
+        atomic_write_text(log_path, "".join(json.dumps(line) + "\n" for line in kept))
+        logging.info("SAC %s: resumed after checkpoint %d (env step %d)", cfg.env, start - 1, meta["env_step"])
+    else:
+        atomic_write_text(config_path, config_text)
+        atomic_write_text(log_path, "")
+    warmup = make_chunk(cfg, env, nets, cfg.random_steps // cfg.num_envs, learn=False) if start == 0 else None
     chunk = make_chunk(cfg, env, nets, cfg.steps_per_chunk, learn=True)
     evaluate = make_mjx_evaluate(env, nets, cfg.eval_episodes) if cfg.eval_episodes > 0 else None
-    n_ckpt = cfg.num_chunks + 1
-    t0 = time.time()
-    log_path = out / "train_log.jsonl"
-    log_path.write_text("")
+    t0 = time.time() - wall_offset
 
     def record(index: int, step: int, metrics: dict) -> dict:
         params = run.learner.actor.params
@@ -388,11 +417,18 @@ def train(cfg: SACConfig, out_dir: str | pathlib.Path, log_fn: Callable[[dict], 
             f.write(json.dumps(line) + "\n")
         if log_fn is not None:
             log_fn(line)
+        if index % state_every == 0 or index == n_ckpt - 1:
+            # After the log line: a kill between the two only repeats this chunk on resume.
+            store.save(index, run, {"checkpoint": index, "env_step": step, "wall_s": line["wall_s"]})
         return line
 
-    run, m = warmup(run, jax.random.fold_in(k_run, 0), jnp.int32(-1))
-    line = record(0, cfg.random_steps, m)
-    for k in range(1, n_ckpt):
+    line = read_log(out)[-1] if start > 0 else None
+    if start == 0:
+        run, m = warmup(run, jax.random.fold_in(k_run, 0), jnp.int32(-1))
+        line = record(0, cfg.random_steps, m)
+        start = 1
+    end = n_ckpt if stop_after is None else min(n_ckpt, start + stop_after)
+    for k in range(start, end):
         # Chunk k's rows are tagged with checkpoint k-1: the params that started collecting them.
         run, m = chunk(run, jax.random.fold_in(k_run, k), jnp.int32(k - 1))
         line = record(k, cfg.random_steps + k * cfg.checkpoint_every, m)
