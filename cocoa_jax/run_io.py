@@ -49,7 +49,7 @@ class CheckpointStore:
         self._manager = ocp.CheckpointManager(self.directory / "steps", options=options)
 
     def save(self, step: int, tree: Any, meta: dict) -> None:
-        self._manager.save(step, args=ocp.args.Composite(tree=ocp.args.StandardSave(tree),
+        self._manager.save(step, args=ocp.args.Composite(tree=ocp.args.StandardSave(_drop_empty(tree)),
                                                          meta=ocp.args.JsonSave(meta)), force=True)
         self._manager.wait_until_finished()
 
@@ -58,15 +58,15 @@ class CheckpointStore:
         step = self._manager.latest_step()
         if step is None:
             return None
-        abstract = _abstract(template)
+        abstract = _abstract(_drop_empty(template))
         out = self._manager.restore(step, args=ocp.args.Composite(tree=ocp.args.StandardRestore(abstract),
                                                                   meta=ocp.args.JsonRestore()))
-        return out["tree"], out["meta"]
+        return _refill_empty(template, out["tree"]), out["meta"]
 
     def save_named(self, name: str, tree: Any, meta: dict) -> None:
         path = self.directory / name
         with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
-            ckptr.save(path, args=ocp.args.Composite(tree=ocp.args.StandardSave(tree),
+            ckptr.save(path, args=ocp.args.Composite(tree=ocp.args.StandardSave(_drop_empty(tree)),
                                                      meta=ocp.args.JsonSave(jsonable(meta))), force=True)
 
     def restore_named(self, name: str, template: Any) -> tuple[Any, dict] | None:
@@ -74,9 +74,26 @@ class CheckpointStore:
         if not path.exists():
             return None
         with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckptr:
-            out = ckptr.restore(path, args=ocp.args.Composite(tree=ocp.args.StandardRestore(_abstract(template)),
-                                                              meta=ocp.args.JsonRestore()))
-        return out["tree"], out["meta"]
+            out = ckptr.restore(path, args=ocp.args.Composite(
+                tree=ocp.args.StandardRestore(_abstract(_drop_empty(template))), meta=ocp.args.JsonRestore()))
+        return _refill_empty(template, out["tree"]), out["meta"]
+
+
+def _drop_empty(tree: Any) -> Any:
+    """Zero-size leaves (e.g. MJX's ``data.act`` in models without actuator state) as None: orbax
+    refuses to write them, and they carry nothing but a shape, which the restore template has."""
+    import jax
+
+    return jax.tree.map(lambda x: None if np.size(x) == 0 else x, tree)
+
+
+def _refill_empty(template: Any, restored: Any) -> Any:
+    import jax
+
+    it = iter(jax.tree.leaves(restored))  # the non-empty leaves, in the template's order
+    flat, treedef = jax.tree.flatten(template)
+    out = [x if np.size(x) == 0 else next(it) for x in flat]
+    return jax.tree.unflatten(treedef, out)
 
 
 def _abstract(template: Any) -> Any:

@@ -20,6 +20,7 @@ class ToyState:
     terminated: jax.Array
     truncated: jax.Array
     steps: jax.Array
+    act: jax.Array  # zero-size, as MJX's data.act in models without actuator state (checkpointing must cope)
 
 
 class ToyEnv:
@@ -33,7 +34,7 @@ class ToyEnv:
     def _state(self, x, reward, terminated, steps):
         truncated = steps >= self.max_episode_steps
         return ToyState(jnp.stack([x, jnp.float32(1.0)]), jnp.float32(reward), terminated | truncated,
-                        terminated, truncated, steps)
+                        terminated, truncated, steps, jnp.zeros((0,)))
 
     def reset(self, key):
         return self._state(jax.random.uniform(key, (), minval=-1.0, maxval=1.0), 0.0, jnp.bool_(False), jnp.int32(0))
