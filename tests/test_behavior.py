@@ -175,5 +175,8 @@ def test_pick_medium_and_replay_segments_by_hand():
 @pytest.mark.slow
 def test_tiny_sac_on_mjx_halfcheetah(tmp_path):
     cfg = _tiny_cfg(env="halfcheetah", total_steps=256 + 2 * 128, max_episode_steps=20, eval_episodes=2)
+    first = sac.train(cfg, tmp_path, stop_after=1)  # then resume: the run state holds MJX data (zero-size act)
+    assert first["checkpoint"] == 1
     last = sac.train(cfg, tmp_path)
     assert np.isfinite(last["critic_loss"]) and last["buffer_histogram"][:3] == [256, 128, 128]
+    assert [l["checkpoint"] for l in sac.read_log(tmp_path)] == [0, 1, 2]

@@ -145,7 +145,7 @@ def test_medium_replay_from_manifest(tmp_path):
 
 def test_get_dataset_resolution_and_cache(tmp_path, caplog):
     cache, d4rl_dir = tmp_path / "cache", tmp_path / "d4rl"
-    # medium before the GPU session: a clear error naming the training command
+    # a policy directory without the policy: a clear error naming the training command
     with pytest.raises(policy_io.PolicyNotShippedError, match="train_behavior --env=walker2d"):
         get_dataset("walker2d-medium-v2", 1000, cache, policy_dir=tmp_path / "none")
     path, source = get_dataset("hopper-random-v2", 2000, cache, progress=False, num_envs=4)
