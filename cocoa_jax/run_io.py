@@ -53,9 +53,12 @@ class CheckpointStore:
                                                          meta=ocp.args.JsonSave(meta)), force=True)
         self._manager.wait_until_finished()
 
+    def latest_step(self) -> int | None:
+        return self._manager.latest_step()
+
     def restore_latest(self, template: Any) -> tuple[Any, dict] | None:
         """(tree, meta) of the newest checkpoint, shaped like ``template``; None if there is none."""
-        step = self._manager.latest_step()
+        step = self.latest_step()
         if step is None:
             return None
         abstract = _abstract(_drop_empty(template))

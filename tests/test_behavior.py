@@ -126,6 +126,8 @@ def test_killed_sac_run_resumes_to_the_uninterrupted_result(tmp_path):
     # other settings on the same directory: a clear error naming config.json and the field
     with pytest.raises(ValueError, match=r"config\.json.*batch_size"):
         sac.train(_tiny_cfg(eval_episodes=0, batch_size=32), tmp_path / "b", env=ToyEnv(10))
+    with pytest.raises(ValueError, match=r"config\.json.*buffer_size"):  # a shape change: still our error
+        sac.train(_tiny_cfg(eval_episodes=0, buffer_size=1024), tmp_path / "b", env=ToyEnv(10))
 
 
 def test_numpy_policy_matches_networks_tanh_gaussian():

@@ -377,20 +377,21 @@ def train(cfg: SACConfig, out_dir: str | pathlib.Path, log_fn: Callable[[dict], 
     log_path = out / "train_log.jsonl"
 
     store = CheckpointStore(out / "state", max_to_keep=1)
-    restored = store.restore_latest(run)
-    start, wall_offset = 0, 0.0
-    if restored is not None:
+    start, wall_offset, line = 0, 0.0, None
+    if store.latest_step() is not None:
+        # Config first: other shapes (buffer_size, num_envs) would otherwise fail inside orbax's restore.
         previous = json.loads(config_path.read_text()) if config_path.exists() else None
         current = json.loads(config_text)
         if previous != current:
             diff = sorted(k for k in current if previous is None or previous.get(k) != current[k])
             raise ValueError(f"{config_path}: the run in {out} was started with another SACConfig (differs in "
                              f"{diff}); resume with the same settings or train into a new directory")
-        run, meta = restored
+        run, meta = store.restore_latest(run)
         start, wall_offset = meta["checkpoint"] + 1, meta["wall_s"]
         # Cut the log back to the restored state: chunks after it are recomputed, identically.
-        kept = [line for line in read_log(out) if line["checkpoint"] < start] if log_path.exists() else []
-        atomic_write_text(log_path, "".join(json.dumps(line) + "\n" for line in kept))
+        kept = [ln for ln in read_log(out) if ln["checkpoint"] < start] if log_path.exists() else []
+        atomic_write_text(log_path, "".join(json.dumps(ln) + "\n" for ln in kept))
+        line = kept[-1] if kept else None
         logging.info("SAC %s: resumed after checkpoint %d (env step %d)", cfg.env, start - 1, meta["env_step"])
     else:
         atomic_write_text(config_path, config_text)
@@ -422,7 +423,6 @@ def train(cfg: SACConfig, out_dir: str | pathlib.Path, log_fn: Callable[[dict], 
             store.save(index, run, {"checkpoint": index, "env_step": step, "wall_s": line["wall_s"]})
         return line
 
-    line = read_log(out)[-1] if start > 0 else None
     if start == 0:
         run, m = warmup(run, jax.random.fold_in(k_run, 0), jnp.int32(-1))
         line = record(0, cfg.random_steps, m)
