@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import logging
 import math
 import pathlib
@@ -170,6 +171,32 @@ def _epoch_keys(seed_keys: jax.Array, epoch: int) -> jax.Array:
 # --------------------------------------------------------------------------------------------------
 
 
+# TrainConfig fields a resumed run may change: they do not touch the results.
+RESUME_FREE_FIELDS = ("checkpoint_every", "shard_seeds")
+
+
+def _check_resume_config(cfg: TrainConfig, workdir: pathlib.Path, store: CheckpointStore) -> None:
+    """Refuse to resume ``workdir`` under another config (before orbax meets mismatched shapes).
+
+    A fresh run writes its TrainConfig to config.json at once, so even the COCOA models saved before
+    the first epoch are guarded."""
+    config_path = workdir / "config.json"
+    current = jsonable(cfg)
+    started = store.latest_step() is not None or (store.directory / "cocoa_models").exists()
+    if not started:
+        atomic_write_json(config_path, {"train": current})
+        return
+    if not config_path.exists():
+        raise ValueError(f"{config_path}: missing, but {store.directory} holds checkpoints; cannot tell "
+                         f"which config they belong to (train into a new directory)")
+    previous = json.loads(config_path.read_text()).get("train", {})
+    diff = sorted(k for k in set(current) | set(previous)
+                  if k not in RESUME_FREE_FIELDS and previous.get(k) != current.get(k))
+    if diff:
+        raise ValueError(f"{config_path}: the run in {workdir} was started with another TrainConfig "
+                         f"(differs in {diff}); resume with the same settings or train into a new directory")
+
+
 def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = True,
           stop_after: int | None = None) -> dict[str, Any]:
     """Train (or resume) a run in ``workdir``; returns the summary (also written to summary.json).
@@ -200,6 +227,7 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     k_eval, k_cocoa = jax.random.split(jax.random.fold_in(root, 2**31 - 1))  # shared by all seeds
 
     store = CheckpointStore(workdir / "checkpoints")
+    _check_resume_config(cfg, workdir, store)
     cocoa_state, cocoa_info = None, {}
     if cfg.cocoa:
         t0 = time.perf_counter()

@@ -35,6 +35,7 @@ flags.DEFINE_bool("ship", False, "after training, evaluate in C MuJoCo and ship 
 flags.DEFINE_bool("ship_only", False, "skip training; select and ship from an existing --out")
 flags.DEFINE_integer("ship_episodes", 10, "C MuJoCo evaluation episodes per checkpoint")
 flags.DEFINE_integer("replay_sequence", 8, "checkpoints shipped for medium-replay regeneration")
+flags.DEFINE_integer("expert_checkpoint", None, "ship this checkpoint as the expert (default: the final one)")
 flags.DEFINE_string("policy_dir", None, "where to ship (default cocoa_jax/behavior/policies)")
 
 
@@ -63,7 +64,8 @@ def main(_):
     if FLAGS.ship or FLAGS.ship_only:
         t0 = time.time()
         result = select.select_and_ship(out, FLAGS.env, policy_dir=FLAGS.policy_dir, episodes=FLAGS.ship_episodes,
-                                        replay_sequence=FLAGS.replay_sequence)
+                                        replay_sequence=FLAGS.replay_sequence,
+                                        expert_checkpoint=FLAGS.expert_checkpoint)
         logging.info("shipped in %.1f s: %s", time.time() - t0, json.dumps(result, indent=1))
 
 

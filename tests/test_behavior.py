@@ -182,3 +182,28 @@ def test_tiny_sac_on_mjx_halfcheetah(tmp_path):
     last = sac.train(cfg, tmp_path)
     assert np.isfinite(last["critic_loss"]) and last["buffer_histogram"][:3] == [256, 128, 128]
     assert [l["checkpoint"] for l in sac.read_log(tmp_path)] == [0, 1, 2]
+
+
+def test_select_and_ship_expert_is_final_or_the_chosen_stop(tmp_path, monkeypatch):
+    cfg = sac.SACConfig(env="hopper", hidden_dims=(8, 8))
+    actor = networks.make_actor(networks.NetConfig(hidden_dims=(8, 8)), 3)
+    run = tmp_path / "run"
+    returns = [10.0, 400.0, 900.0, 3000.0, 1200.0]  # the last policy falls, as walker2d's did
+    run.mkdir()
+    with open(run / "train_log.jsonl", "w") as f:
+        for i in range(len(returns)):
+            sac.save_checkpoint(run, i, 1000 * (i + 1), actor.init(jax.random.key(i), jnp.zeros((1, 11))), cfg)
+            f.write(json.dumps({"checkpoint": i, "buffer_histogram": [100] + [50] * i}) + "\n")
+    fake = [{"checkpoint": i, "return_mean": r, "return_std": 1.0, "deterministic_mean": r} for i, r in enumerate(returns)]
+    monkeypatch.setattr(select, "evaluate_checkpoints", lambda *a, **k: fake)
+
+    final = select.select_and_ship(run, "hopper", policy_dir=tmp_path / "p1", replay_sequence=2)
+    assert (final["expert"]["checkpoint_index"], final["medium"]["checkpoint_index"]) == (4, 1)  # 1200/3 ~ 400
+    stopped = select.select_and_ship(run, "hopper", policy_dir=tmp_path / "p2", replay_sequence=2, expert_checkpoint=3)
+    assert (stopped["expert"]["checkpoint_index"], stopped["medium"]["checkpoint_index"]) == (3, 2)  # 3000/3 ~ 900
+    assert "expert: checkpoint 3" in stopped["expert"]["notes"] and stopped["expert"]["eval_return_mean"] == 3000.0
+    assert stopped["replay"]["medium_checkpoint"] == 2 and stopped["replay"]["buffer_rows"] == 200
+    _, card = policy_io.load_policy("hopper", "expert", tmp_path / "p2")
+    assert card.training_step == 4000
+    with pytest.raises(ValueError, match="expert_checkpoint=5: .*0..4"):
+        select.select_and_ship(run, "hopper", policy_dir=tmp_path / "p3", expert_checkpoint=5)

@@ -67,6 +67,10 @@ def test_kill_and_resume_equals_straight_run(hopper_file, tmp_path):
     part = train(cfg, tmp_path / "resumed", progress=False, stop_after=3)  # "killed" after epoch 3
     assert part == {"complete": False, "epoch": 3, "workdir": str(tmp_path / "resumed")}
     assert [r["epoch"] for r in _rows(tmp_path / "resumed")] == [1, 2, 3]
+    # Resuming under other settings is refused before any state is restored; the files stay intact.
+    with pytest.raises(ValueError, match=r"config.json: .*differs in \['batch_size', 'num_seeds'\]"):
+        train(_cfg(hopper_file, batch_size=8, num_seeds=3), tmp_path / "resumed", progress=False)
+    train(_cfg(hopper_file, checkpoint_every=1), tmp_path / "resumed", progress=False, stop_after=0)
     resumed = train(cfg, tmp_path / "resumed", progress=False)
 
     assert _rows(tmp_path / "resumed") == _rows(tmp_path / "straight")  # metrics, scores, every epoch

@@ -2,8 +2,10 @@
 
 * Every checkpoint is evaluated in gymnasium's C MuJoCo (the simulator the datasets are collected in),
   with sampled actions (the collection policy) and with the mean action.
-* expert = the final checkpoint; medium = the checkpoint whose stochastic return is closest to one
-  third of the expert's (D4RL's early-stopping definition; earliest on ties).
+* expert = the final checkpoint (default; D4RL's "trained to completion"), or with ``expert_checkpoint``
+  an earlier one, i.e. the run treated as stopped there (recorded in the card); medium = the checkpoint
+  up to the expert whose stochastic return is closest to one third of the expert's (D4RL's
+  early-stopping definition; earliest on ties).
 * medium-replay: the run's replay buffer at the medium checkpoint held ``buffer_histogram`` rows per
   producing checkpoint. The buffer itself is too large to ship, so ``replay_sequence`` checkpoints,
   evenly spaced over [0, medium), are shipped, each producer's rows are assigned to the nearest
@@ -75,14 +77,21 @@ def replay_segments(histogram: list[int], medium: int, num_shipped: int) -> tupl
 
 
 def select_and_ship(run_dir: str | pathlib.Path, env: str, *, policy_dir=None, episodes: int = 10,
-                    replay_sequence: int = 8, workers: int | None = None, seed: int = 0) -> dict:
-    """Evaluate, pick expert/medium/replay sequence and write them with cards into ``policy_dir``."""
+                    replay_sequence: int = 8, workers: int | None = None, seed: int = 0,
+                    expert_checkpoint: int | None = None) -> dict:
+    """Evaluate, pick expert/medium/replay sequence and write them with cards into ``policy_dir``.
+
+    ``expert_checkpoint``: ship this checkpoint as the expert instead of the final one (a run whose
+    last policies fall, e.g. walker2d past 1.9M steps; see DATASETS.md)."""
     run_dir = pathlib.Path(run_dir)
     log = {line["checkpoint"]: line for line in read_log(run_dir)}
     evals = evaluate_checkpoints(run_dir, env, episodes, workers=workers)
     (run_dir / "cpu_eval.json").write_text(json.dumps(evals, indent=1))
     returns = np.array([e["return_mean"] for e in evals])
-    expert = len(evals) - 1
+    final = len(evals) - 1
+    if expert_checkpoint is not None and not 0 <= expert_checkpoint <= final:
+        raise ValueError(f"expert_checkpoint={expert_checkpoint}: {run_dir}/checkpoints holds 0..{final}")
+    expert = final if expert_checkpoint is None else expert_checkpoint
     medium = pick_medium(returns, expert)
     shipped, segments = replay_segments(log[medium]["buffer_histogram"], medium, replay_sequence)
 
@@ -101,7 +110,9 @@ def select_and_ship(run_dir: str | pathlib.Path, env: str, *, policy_dir=None, e
             base, name=name, eval_return_mean=e["return_mean"], eval_return_std=e["return_std"],
             eval_episodes=episodes, normalized_score=float(normalized_score(env, e["return_mean"])),
             deterministic_return_mean=e["deterministic_mean"],
-            notes=f"SAC run {run_dir.name}; checkpoint {index} of {expert}; evaluated in gymnasium C MuJoCo")
+            notes=f"SAC run {run_dir.name}; checkpoint {index} of {final}"
+                  f"{'' if expert == final else f' (expert: checkpoint {expert}, the run treated as stopped there)'}"
+                  f"; evaluated in gymnasium C MuJoCo")
         policy_io.save_policy(policy, card, root)
         return json.loads(card.to_json())
 
