@@ -15,6 +15,7 @@ from absl import app, flags
 
 from cocoa_jax import algos
 from cocoa_jax.cocoa.pipeline import CocoaPipelineConfig
+from experiments.xla_env import use_deterministic_gpu_ops
 
 FLAGS = flags.FLAGS
 flags.DEFINE_enum("algo", "iql", list(algos.ALGORITHMS), "Base algorithm.")
@@ -47,6 +48,7 @@ flags.DEFINE_enum("matmul_precision", "default", ["default", "float32", "tensorf
                   "jax_default_matmul_precision for training.")
 flags.DEFINE_enum("compute_dtype", "float32", ["float32", "bfloat16"],
                   "Network trunk compute dtype: float32 (reference) or bfloat16 (mixed precision; GPU).")
+flags.DEFINE_bool("deterministic_gpu", False, "XLA:GPU deterministic reductions/scatters (MJX physics is otherwise not run-to-run reproducible on a GPU; slower).")
 flags.DEFINE_integer("stop_after", None, "Return after this many epochs (resume later with the same command).")
 
 
@@ -78,6 +80,8 @@ def main(argv):
     del argv
     if FLAGS.workdir is None:
         raise app.UsageError("--workdir is required")
+    if FLAGS.deterministic_gpu:
+        logging.info("XLA_FLAGS=%s", use_deterministic_gpu_ops())
     import jax
 
     if FLAGS.matmul_precision != "default":

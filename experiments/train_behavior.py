@@ -15,6 +15,8 @@ import time
 
 from absl import app, flags
 
+from experiments.xla_env import use_deterministic_gpu_ops
+
 FLAGS = flags.FLAGS
 flags.DEFINE_enum("env", "hopper", ["halfcheetah", "hopper", "walker2d"], "env to train on")
 flags.DEFINE_string("out", None, "run directory (default runs/behavior/<env>)")
@@ -31,6 +33,7 @@ flags.DEFINE_integer("state_every", 1, "checkpoints between resumable run states
 flags.DEFINE_integer("stop_after", None, "return after this many chunks (the run stays resumable)")
 flags.DEFINE_integer("eval_episodes", 0, "in-training MJX eval episodes (0: off)")
 flags.DEFINE_integer("eval_every", 10, "checkpoints between in-training MJX evaluations")
+flags.DEFINE_bool("deterministic_gpu", False, "XLA:GPU deterministic reductions/scatters (MJX physics is otherwise not run-to-run reproducible on a GPU; slower).")
 flags.DEFINE_bool("ship", False, "after training, evaluate in C MuJoCo and ship expert/medium/replay policies")
 flags.DEFINE_bool("ship_only", False, "skip training; select and ship from an existing --out")
 flags.DEFINE_integer("ship_episodes", 10, "C MuJoCo evaluation episodes per checkpoint")
@@ -41,6 +44,8 @@ flags.DEFINE_string("policy_dir", None, "where to ship (default cocoa_jax/behavi
 
 def main(_):
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    if FLAGS.deterministic_gpu:
+        logging.info("XLA_FLAGS=%s", use_deterministic_gpu_ops())
     from cocoa_jax.behavior import sac, select
 
     out = FLAGS.out or f"runs/behavior/{FLAGS.env}"

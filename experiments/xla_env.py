@@ -1,0 +1,28 @@
+"""Process-level XLA settings the CLIs offer as flags (they must be set before JAX starts a backend)."""
+
+from __future__ import annotations
+
+import os
+
+DETERMINISTIC_GPU_FLAG = "--xla_gpu_deterministic_ops=true"
+
+
+def use_deterministic_gpu_ops() -> str:
+    """Make XLA:GPU reductions and scatters run-to-run deterministic; returns the resulting XLA_FLAGS.
+
+    Why: MJX's constraint solver and contact code scatter-add with atomics, so two GPU runs of the same
+    seed drift apart from the first physics step (measured: the same walker2d SAC warm-up gave
+    train_return 0.108099 and 0.108138, and the actors differed by up to 0.72 after one learning
+    chunk). With this flag the two runs' physics-only warm-up chunk matched exactly; it costs speed
+    (BENCHMARKS.md). XLA:CPU is deterministic without it.
+    """
+    from jax._src import xla_bridge  # jax has no public "is a backend up?" query
+
+    if xla_bridge.backends_are_initialized():
+        raise RuntimeError("use_deterministic_gpu_ops() must run before the first JAX computation "
+                           "(XLA reads XLA_FLAGS when it starts a backend)")
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    if DETERMINISTIC_GPU_FLAG not in flags:
+        flags.append(DETERMINISTIC_GPU_FLAG)
+    os.environ["XLA_FLAGS"] = " ".join(flags)
+    return os.environ["XLA_FLAGS"]
