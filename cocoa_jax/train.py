@@ -8,9 +8,11 @@ Data flow::
 
 * One seed axis, leading, on every state leaf. Seed i's randomness is ``fold_in(seed_key_i, epoch)``,
   so a run resumed from a checkpoint continues to exactly the results of an uninterrupted run.
-* Evaluation runs in MJX, batched over seeds × episodes: a sparse learning curve every
-  ``eval_every`` epochs, and the paper's metric — the mean over the last ``last_k`` epochs — by
-  keeping those epochs' actor parameters and evaluating them together in one call at the end.
+* Evaluation runs in MJX, batched over seeds × episodes and over policy snapshots (MJX is
+  latency-bound: 10 snapshots cost about one): a sparse learning curve every ``eval_every`` epochs,
+  whose snapshots are evaluated ``eval_group`` at a time (their rows are logged when scored), and the
+  paper's metric — the mean over the last ``last_k`` epochs — by keeping those epochs' actor
+  parameters and evaluating them together in one call at the end.
 * Orbax checkpoints every ``checkpoint_every`` epochs and at the end (atomic); logs are per-seed
   JSONL/CSV and TensorBoard, with the resolved config saved next to them.
 """
@@ -57,6 +59,9 @@ class TrainConfig:
     batch_size: int = 256
     eval_episodes: int = 10
     eval_every: int = 10  # learning-curve evaluation every this many epochs (before the final window)
+    # Learning-curve evaluations batched into one call: MJX evaluation is latency-bound (10 snapshots
+    # cost about what one does), so the curve's scores are logged when a group of this many is full.
+    eval_group: int = 10
     last_k: int = 10  # the paper's score: mean over the last k epochs' evaluations
     checkpoint_every: int = 10
     precompute_anchors: bool = True  # +COCOA: anchors of all dataset s, s' once (same values as on the fly)
@@ -79,7 +84,7 @@ class TrainConfig:
             raise ValueError(f"unknown algorithm {self.algo!r}: expected one of {list(algos.ALGORITHMS)}")
         data_lib.parse_task(self.task)
         for name in ("num_seeds", "epochs", "steps_per_epoch", "batch_size", "eval_episodes", "eval_every",
-                     "last_k", "checkpoint_every"):
+                     "eval_group", "last_k", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
 
@@ -171,6 +176,27 @@ def _epoch_keys(seed_keys: jax.Array, epoch: int) -> jax.Array:
 # --------------------------------------------------------------------------------------------------
 
 
+class CurveGroup:
+    """Learning-curve snapshots waiting to be evaluated together: ``buffer`` [G, S, ...actor], one slot
+    per pending epoch in ``epochs``. A group is evaluated when G are pending or at the last curve
+    epoch, so its members (and their evaluation keys) depend only on the schedule, not on where a run
+    was stopped and resumed. Unused slots are evaluated too (free on a latency-bound MJX batch, and one
+    compiled shape); the CPU evaluator is given the same [G, S] stack."""
+
+    def __init__(self, size: int, actor_like, last_epoch: int):
+        self.size, self.last_epoch = size, last_epoch
+        self.buffer = jax.tree.map(lambda x: jnp.zeros((size,) + x.shape, x.dtype), actor_like)
+        self.epochs: list[int] = []
+
+    def add(self, epoch: int, actor) -> None:
+        slot = len(self.epochs)
+        self.buffer = jax.tree.map(lambda buf, x: buf.at[slot].set(x), self.buffer, actor)
+        self.epochs.append(epoch)
+
+    def full_at(self, epoch: int) -> bool:
+        return bool(self.epochs) and (len(self.epochs) == self.size or epoch == self.last_epoch)
+
+
 # TrainConfig fields a resumed run may change: they do not touch the results.
 RESUME_FREE_FIELDS = ("checkpoint_every", "shard_seeds")
 
@@ -244,28 +270,62 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
             anchor_fn, s, device_data.observations, device_data.next_observations)))(cocoa_state)
     epoch_fn = make_epoch_fn(algo, cfg.steps_per_epoch, cfg.batch_size, anchors is not None)
 
+    eval_backend = _eval_backend(cfg)
     run_eval = _evaluator(cfg, task, _policy_apply(algo))
     last_k = min(cfg.last_k, cfg.epochs)
-    snapshots = jax.tree.map(lambda x: jnp.zeros((last_k,) + x.shape, x.dtype), algo.policy_params(states).actor)
-    eval_epochs = set(cfg.eval_epochs())
+    actor0 = algo.policy_params(states).actor
+    snapshots = jax.tree.map(lambda x: jnp.zeros((last_k,) + x.shape, x.dtype), actor0)
+    eval_epochs = cfg.eval_epochs()
+    group = CurveGroup(cfg.eval_group, actor0, last_epoch=eval_epochs[-1] if eval_epochs else 0)
+    eval_epochs = set(eval_epochs)
 
-    # Resume: the checkpoint holds states, snapshots and the epoch; logs are cut back to it.
+    # Resume: the checkpoint holds states, snapshots, the pending learning-curve group and the epoch;
+    # logs are cut back to the last row written (rows waiting for their group's scores are rewritten).
     start_epoch, history = 0, []
-    restored = store.restore_latest({"states": states, "snapshots": snapshots})
+    restored = store.restore_latest({"states": states, "snapshots": snapshots, "curve": group.buffer})
     if restored is not None:
         tree, meta = restored
         states, snapshots = placement.seeds(tree["states"]), tree["snapshots"]
         start_epoch, history = meta["epoch"], meta["history"]
+        group.buffer, group.epochs = tree["curve"], list(meta["pending_evals"])
         log.info("resumed from epoch %d", start_epoch)
+    written_epoch = group.epochs[0] - 1 if group.epochs else start_epoch
+    held = [row for row in history if row["epoch"] > written_epoch]  # rows waiting for scores
 
     config_record = {"train": jsonable(cfg), "algo": jsonable(algo_cfg),
                      "data": data_info, "cocoa": cocoa_info, "backend": jax.default_backend(),
                      "devices": [str(d) for d in jax.devices()], "seed_devices": placement.num_devices}
     atomic_write_json(workdir / "config.json", config_record)
-    logger = RunLogger(workdir, cfg.num_seeds, resume_epoch=start_epoch)
+    logger = RunLogger(workdir, cfg.num_seeds, resume_epoch=written_epoch)
+    by_epoch = {row["epoch"]: row for row in history}
+
+    def flush_curve():
+        """Evaluate the pending group in one call; fill in its rows' scores and write the held rows."""
+        t0 = time.perf_counter()
+        pp = algo.policy_params(states)
+        # MJX: the whole buffer (one compiled shape; spare slots are free at this batch). CPU: cost
+        # grows with episodes, so only the pending slots.
+        n = group.size if eval_backend == "mjx" else len(group.epochs)
+        actors = jax.tree.map(lambda b: b[:n], group.buffer)
+        stacked = algos.PolicyParams(actor=actors, cocoa=jax.tree.map(
+            lambda x: jnp.broadcast_to(x, (n,) + x.shape), pp.cocoa))
+        returns, scores = run_eval(stacked, jax.random.fold_in(k_eval, group.epochs[0]), 2)  # [n, S, E]
+        timings["eval_s"] += time.perf_counter() - t0
+        for j, e in enumerate(group.epochs):
+            by_epoch[e]["score"] = scores[j].mean(-1).tolist()
+            by_epoch[e]["return"] = returns[j].mean(-1).tolist()
+        group.epochs = []
+        for row in held:
+            logger.write(row)
+        held.clear()
 
     end_epoch = cfg.epochs if stop_after is None else min(cfg.epochs, start_epoch + stop_after)
     bar = _progress(progress, cfg.epochs, start_epoch, f"{cfg.algo}{'+cocoa' if cfg.cocoa else ''} {cfg.task}")
+
+    def save(epoch):
+        store.save(epoch, {"states": states, "snapshots": snapshots, "curve": group.buffer},
+                   {"epoch": epoch, "history": history, "pending_evals": group.epochs})
+
     try:
         for epoch in range(start_epoch + 1, end_epoch + 1):
             t0 = time.perf_counter()
@@ -279,14 +339,17 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
                 actor = algo.policy_params(states).actor
                 snapshots = jax.tree.map(lambda buf, x: buf.at[slot].set(x), snapshots, actor)
             row = {"epoch": epoch, "metrics": {k: np.asarray(v).tolist() for k, v in metrics.items()}}
-            if epoch in eval_epochs:
-                t0 = time.perf_counter()
-                returns, scores = run_eval(algo.policy_params(states), jax.random.fold_in(k_eval, epoch), 1)
-                timings["eval_s"] += time.perf_counter() - t0
-                row["score"] = scores.mean(-1).tolist()
-                row["return"] = returns.mean(-1).tolist()
             history.append(row)
-            logger.write(row)
+            by_epoch[epoch] = row
+            held.append(row)
+            if epoch in eval_epochs:
+                group.add(epoch, algo.policy_params(states).actor)
+            if group.full_at(epoch):
+                flush_curve()
+            elif not group.epochs:
+                for r in held:
+                    logger.write(r)
+                held.clear()
             if bar is not None:
                 bar.update(1)
                 post = {"loss": f"{_headline(metrics):.3g}"}
@@ -295,7 +358,7 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
                     post["score"] = f"{np.mean(scored[-1]['score']):.1f}"
                 bar.set_postfix(post)
             if epoch % cfg.checkpoint_every == 0 or epoch == cfg.epochs:
-                store.save(epoch, {"states": states, "snapshots": snapshots}, {"epoch": epoch, "history": history})
+                save(epoch)
     finally:
         if bar is not None:
             bar.close()
@@ -303,7 +366,7 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
 
     if end_epoch < cfg.epochs:
         if end_epoch % cfg.checkpoint_every:
-            store.save(end_epoch, {"states": states, "snapshots": snapshots}, {"epoch": end_epoch, "history": history})
+            save(end_epoch)
         return {"complete": False, "epoch": end_epoch, "workdir": str(workdir)}
 
     # The paper's metric: the last k epochs' policies, evaluated together in one call.
@@ -359,12 +422,15 @@ def _cocoa_template(cfg: TrainConfig, t: data_lib.Transitions):
     return jax.eval_shape(jax.vmap(one), jax.random.split(jax.random.key(0), cfg.num_seeds))
 
 
+def _eval_backend(cfg: TrainConfig) -> str:
+    if cfg.eval_backend == "auto":
+        return "cpu" if jax.default_backend() == "cpu" else "mjx"
+    return cfg.eval_backend
+
+
 def _evaluator(cfg: TrainConfig, task: data_lib.Task, policy_apply):
     """``run_eval(policy_params, key, batch_ndim) -> (returns, scores)`` as numpy ``[*lead, E]``."""
-    backend = cfg.eval_backend
-    if backend == "auto":
-        backend = "cpu" if jax.default_backend() == "cpu" else "mjx"
-    if backend == "cpu":
+    if _eval_backend(cfg) == "cpu":
         from cocoa_jax.envs.cpu import evaluate_cpu
 
         def run_cpu(pp, key, batch_ndim):

@@ -31,6 +31,7 @@ flags.DEFINE_integer("steps_per_epoch", 1000, "Updates per epoch.")
 flags.DEFINE_integer("batch_size", 256, "Batch size per seed.")
 flags.DEFINE_integer("eval_episodes", 10, "Evaluation episodes per seed.")
 flags.DEFINE_integer("eval_every", 10, "Learning-curve evaluation interval in epochs.")
+flags.DEFINE_integer("eval_group", 10, "Learning-curve evaluations batched into one call (scores logged per group).")
 flags.DEFINE_integer("last_k", 10, "The score is the mean over the last k epochs' evaluations.")
 flags.DEFINE_integer("checkpoint_every", 10, "Checkpoint interval in epochs.")
 flags.DEFINE_enum("eval_backend", "auto", ["auto", "mjx", "cpu"], "Evaluation simulator.")
@@ -67,7 +68,7 @@ def build_config():
     return TrainConfig(
         algo=FLAGS.algo, task=FLAGS.task, cocoa=FLAGS.cocoa, num_seeds=FLAGS.num_seeds, seed=FLAGS.seed,
         epochs=epochs, steps_per_epoch=FLAGS.steps_per_epoch, batch_size=FLAGS.batch_size,
-        eval_episodes=FLAGS.eval_episodes, eval_every=FLAGS.eval_every, last_k=FLAGS.last_k,
+        eval_episodes=FLAGS.eval_episodes, eval_every=FLAGS.eval_every, eval_group=FLAGS.eval_group, last_k=FLAGS.last_k,
         checkpoint_every=FLAGS.checkpoint_every, eval_backend=FLAGS.eval_backend,
         solver_iterations=FLAGS.solver_iterations, ls_iterations=FLAGS.ls_iterations,
         precompute_anchors=FLAGS.precompute_anchors, dataset=FLAGS.dataset, dataset_size=FLAGS.dataset_size,

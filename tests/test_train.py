@@ -53,9 +53,11 @@ def _final_states(cfg, workdir, act_dim=3, obs_dim=11):
     algo = algos.make_algorithm(cfg.algo, obs_dim, act_dim, config=cfg.algo_config())
     template = jax.eval_shape(jax.vmap(algo.init), jax.random.split(jax.random.key(0), cfg.num_seeds))
     last_k = cfg.last_k
-    snaps = jax.eval_shape(lambda s: jax.tree.map(lambda x: jax.numpy.zeros((last_k,) + x.shape, x.dtype),
-                                                  algo.policy_params(s).actor), template)
-    tree, meta = CheckpointStore(workdir / "checkpoints").restore_latest({"states": template, "snapshots": snaps})
+    def stack(n):
+        return jax.eval_shape(lambda s: jax.tree.map(lambda x: jax.numpy.zeros((n,) + x.shape, x.dtype),
+                                                     algo.policy_params(s).actor), template)
+    tree, meta = CheckpointStore(workdir / "checkpoints").restore_latest(
+        {"states": template, "snapshots": stack(last_k), "curve": stack(cfg.eval_group)})
     return tree["states"], meta
 
 
@@ -86,6 +88,30 @@ def test_kill_and_resume_equals_straight_run(hopper_file, tmp_path):
     rows = _rows(tmp_path / "straight")
     assert "score" in rows[1] and "score" not in rows[0]  # eval_every=2; epoch 4 is the last-k window
     assert len(rows[1]["score"]) == 2 and np.all(np.isfinite(rows[1]["metrics"]["value_loss"]))
+
+
+def test_grouped_curve_evaluation_resumes_mid_group(hopper_file, tmp_path):
+    # eval epochs 2, 4, 6 (8 is the last-k window); groups of 2: {2, 4} scored at epoch 4, {6} at 6.
+    cfg = _cfg(hopper_file, epochs=8, eval_group=2, checkpoint_every=3)
+    straight = train(cfg, tmp_path / "straight", progress=False)
+    rows = _rows(tmp_path / "straight")
+    assert [r["epoch"] for r in rows if "score" in r] == [2, 4, 6]
+
+    part = train(cfg, tmp_path / "resumed", progress=False, stop_after=3)  # epoch 2's group is pending
+    assert [r["epoch"] for r in _rows(tmp_path / "resumed")] == [1]  # rows 2-3 wait for the group's scores
+    _, meta = _final_states(cfg, tmp_path / "resumed")
+    assert part["epoch"] == meta["epoch"] == 3 and meta["pending_evals"] == [2]
+    resumed = train(cfg, tmp_path / "resumed", progress=False)
+    assert _rows(tmp_path / "resumed") == rows
+    assert resumed["last_k_score_per_seed"] == straight["last_k_score_per_seed"]
+
+    # Grouping changes when scores are computed, never the training itself.
+    ungrouped = _cfg(hopper_file, epochs=8, eval_group=1, checkpoint_every=3)
+    train(ungrouped, tmp_path / "ungrouped", progress=False)
+    a, _ = _final_states(cfg, tmp_path / "straight")
+    b, _ = _final_states(ungrouped, tmp_path / "ungrouped")
+    jax.tree.map(np.testing.assert_array_equal, a, b)
+    assert [r["metrics"] for r in _rows(tmp_path / "ungrouped")] == [r["metrics"] for r in rows]
 
 
 def test_vmapped_seeds_equal_seeds_run_alone(hopper_file, tmp_path):
