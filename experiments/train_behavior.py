@@ -3,7 +3,7 @@
   python -m experiments.train_behavior --env=hopper --out=runs/behavior/hopper --ship
 
 Writes <out>/{config.json, train_log.jsonl, checkpoints/ckpt_XXXX.{npz,json}, state/}; a killed run
-started again with the same flags resumes from <out>/state (every --state_every checkpoints). With --ship, also
+started again with the same flags resumes from <out>/state (saved every --state_every_s seconds). With --ship, also
 evaluates every checkpoint in C MuJoCo and writes cocoa_jax/behavior/policies/<env>/ (see DATASETS.md).
 --ship_only re-runs the selection on an existing run directory.
 """
@@ -29,7 +29,9 @@ flags.DEFINE_integer("checkpoint_every", 10_240, "env steps between checkpoints"
 flags.DEFINE_integer("buffer_size", 1_000_000, "replay capacity")
 flags.DEFINE_integer("solver_iterations", None, "MJX solver iterations for training (default: the XML's)")
 flags.DEFINE_integer("ls_iterations", None, "MJX line-search iterations for training (default: the XML's)")
-flags.DEFINE_integer("state_every", 1, "checkpoints between resumable run states (orbax, in <out>/state)")
+flags.DEFINE_float("state_every_s", 60.0, "seconds between resumable run states (orbax, in <out>/state; "
+                   "saved after the first chunk past the interval, and after the last chunk)")
+flags.DEFINE_integer("state_every", None, "instead of --state_every_s: checkpoints between resumable run states")
 flags.DEFINE_integer("stop_after", None, "return after this many chunks (the run stays resumable)")
 flags.DEFINE_integer("eval_episodes", 0, "in-training MJX eval episodes (0: off)")
 flags.DEFINE_integer("eval_every", 10, "checkpoints between in-training MJX evaluations")
@@ -64,7 +66,8 @@ def main(_):
             logging.info(" ".join(f"{k}={line[k]:.4g}" if isinstance(line[k], float) else f"{k}={line[k]}"
                                   for k in keys if k in line))
 
-        sac.train(cfg, out, log_fn, state_every=FLAGS.state_every, stop_after=FLAGS.stop_after)
+        every = dict(state_every=FLAGS.state_every) if FLAGS.state_every else dict(state_every_s=FLAGS.state_every_s)
+        sac.train(cfg, out, log_fn, stop_after=FLAGS.stop_after, **every)
         logging.info("%s: training wall-clock %.1f s (compile included)", FLAGS.env, time.time() - t0)
     if FLAGS.ship or FLAGS.ship_only:
         t0 = time.time()

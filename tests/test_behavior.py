@@ -10,6 +10,7 @@ from flax import struct
 
 from cocoa_jax import networks
 from cocoa_jax.behavior import policy_io, sac, select
+from cocoa_jax.run_io import CheckpointStore
 
 
 @struct.dataclass
@@ -104,12 +105,25 @@ def _strip_wall(lines):
     return [{k: v for k, v in line.items() if k != "wall_s"} for line in lines]
 
 
+class Killed(Exception):
+    pass
+
+
+def _kill_at(checkpoint):
+    def log_fn(line):  # runs after the log line is written and before that chunk's state is saved
+        if line["checkpoint"] == checkpoint:
+            raise Killed
+    return log_fn
+
+
 def test_killed_sac_run_resumes_to_the_uninterrupted_result(tmp_path):
-    """Stop after 3 chunks (state saved every 2, so chunk 3 is recomputed), resume: same log, same actor."""
+    """Killed after chunk 3's log line (state saved every 2, so chunk 3 is recomputed), resumed: same log, actor."""
     cfg = _tiny_cfg(eval_episodes=0)
     straight = sac.train(cfg, tmp_path / "a", env=ToyEnv(10))
-    first = sac.train(cfg, tmp_path / "b", env=ToyEnv(10), state_every=2, stop_after=3)
-    assert first["checkpoint"] == 3 and len(sac.read_log(tmp_path / "b")) == 4
+    with pytest.raises(Killed):
+        sac.train(cfg, tmp_path / "b", _kill_at(3), env=ToyEnv(10), state_every=2)
+    assert len(sac.read_log(tmp_path / "b")) == 4
+    assert CheckpointStore(tmp_path / "b" / "state").latest_step() == 2
     resumed = sac.train(cfg, tmp_path / "b", env=ToyEnv(10), state_every=2)
     assert resumed["checkpoint"] == straight["checkpoint"] == 6
     log_a, log_b = sac.read_log(tmp_path / "a"), sac.read_log(tmp_path / "b")
@@ -128,6 +142,24 @@ def test_killed_sac_run_resumes_to_the_uninterrupted_result(tmp_path):
         sac.train(_tiny_cfg(eval_episodes=0, batch_size=32), tmp_path / "b", env=ToyEnv(10))
     with pytest.raises(ValueError, match=r"config\.json.*buffer_size"):  # a shape change: still our error
         sac.train(_tiny_cfg(eval_episodes=0, buffer_size=1024), tmp_path / "b", env=ToyEnv(10))
+
+
+def test_sac_state_saving_schedules(tmp_path):
+    cfg = _tiny_cfg(eval_episodes=0)
+    # stop_after saves at the call's last chunk, whatever the interval, so no finished chunk is redone.
+    part = sac.train(cfg, tmp_path / "stop", env=ToyEnv(10), state_every=100, stop_after=2)
+    assert part["checkpoint"] == 2 and CheckpointStore(tmp_path / "stop" / "state").latest_step() == 2
+    # A time interval of 0 s saves after every chunk; of 1e9 s only after the last one.
+    with pytest.raises(Killed):
+        sac.train(cfg, tmp_path / "every", _kill_at(4), env=ToyEnv(10), state_every_s=0.0)
+    assert CheckpointStore(tmp_path / "every" / "state").latest_step() == 3
+    with pytest.raises(Killed):
+        sac.train(cfg, tmp_path / "never", _kill_at(4), env=ToyEnv(10), state_every_s=1e9)
+    assert CheckpointStore(tmp_path / "never" / "state").latest_step() is None
+    resumed = sac.train(cfg, tmp_path / "never", env=ToyEnv(10), state_every_s=1e9)  # starts over, same end
+    assert CheckpointStore(tmp_path / "never" / "state").latest_step() == resumed["checkpoint"] == 6
+    with pytest.raises(ValueError, match="state_every_s=-1"):
+        sac.train(cfg, tmp_path / "bad", env=ToyEnv(10), state_every_s=-1)
 
 
 def test_numpy_policy_matches_networks_tanh_gaussian():

@@ -346,7 +346,8 @@ def save_checkpoint(out: pathlib.Path, index: int, step: int, actor_params, cfg:
 
 
 def train(cfg: SACConfig, out_dir: str | pathlib.Path, log_fn: Callable[[dict], None] | None = None,
-          env: Any = None, *, state_every: int = 1, stop_after: int | None = None) -> dict:
+          env: Any = None, *, state_every: int = 1, state_every_s: float | None = None,
+          stop_after: int | None = None) -> dict:
     """Run (or resume) SAC; write ``out_dir/{config.json, train_log.jsonl, checkpoints/ckpt_XXXX.{npz,json}}``.
 
     Checkpoint 0 is the initial actor (after the random warm-up); checkpoint k the actor after
@@ -354,8 +355,11 @@ def train(cfg: SACConfig, out_dir: str | pathlib.Path, log_fn: Callable[[dict], 
     wall-clock, optional MJX eval returns, and ``buffer_histogram`` (rows held per producer:
     [random, ckpt 0, ckpt 1, ...]). Returns the last log line.
 
-    Resume: every ``state_every`` chunks (and after the last) the whole run state -- learner,
-    optimisers, vector env states, replay buffer -- goes to an orbax checkpoint in ``out_dir/state``.
+    Resume: every ``state_every`` chunks -- or, with ``state_every_s``, after the first chunk that
+    ends at least that many seconds after the previous save -- and after the last chunk of the call,
+    the whole run state (learner, optimisers, vector env states, replay buffer: ~170 MB at 1M rows)
+    goes to an orbax checkpoint in ``out_dir/state``. Saving costs ~1 s, so on a GPU, where a chunk
+    takes a few seconds, a time interval bounds the overhead and the work a kill can lose.
     Calling ``train`` again on the same directory with the same config continues after the newest
     one, and since chunk k's keys depend only on (seed, k) the run ends exactly where an
     uninterrupted one would (same backend). ``stop_after``: return after this many chunks of this call.
@@ -363,6 +367,8 @@ def train(cfg: SACConfig, out_dir: str | pathlib.Path, log_fn: Callable[[dict], 
     cfg.validate()
     if state_every < 1:
         raise ValueError(f"state_every={state_every} must be >= 1 (chunks between resumable states)")
+    if state_every_s is not None and state_every_s < 0:
+        raise ValueError(f"state_every_s={state_every_s} must be >= 0 (seconds between resumable states)")
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     config_path, config_text = out / "config.json", json.dumps(dataclasses.asdict(cfg), indent=1, sort_keys=True)
@@ -400,8 +406,19 @@ def train(cfg: SACConfig, out_dir: str | pathlib.Path, log_fn: Callable[[dict], 
     chunk = make_chunk(cfg, env, nets, cfg.steps_per_chunk, learn=True)
     evaluate = make_mjx_evaluate(env, nets, cfg.eval_episodes) if cfg.eval_episodes > 0 else None
     t0 = time.time() - wall_offset
+    first = max(start, 1)  # first learning chunk of this call (the warm-up is checkpoint 0)
+    end = n_ckpt if stop_after is None else min(n_ckpt, first + stop_after)
+    last_save = time.time()
+
+    def due(index: int) -> bool:
+        if index >= end - 1:  # the call's last chunk: stop_after leaves the run resumable right here
+            return True
+        if state_every_s is not None:
+            return time.time() - last_save >= state_every_s
+        return index % state_every == 0
 
     def record(index: int, step: int, metrics: dict) -> dict:
+        nonlocal last_save
         params = run.learner.actor.params
         save_checkpoint(out, index, step, params, cfg)
         line = {"checkpoint": index, "env_step": step, "wall_s": round(time.time() - t0, 2)}
@@ -418,16 +435,16 @@ def train(cfg: SACConfig, out_dir: str | pathlib.Path, log_fn: Callable[[dict], 
             f.write(json.dumps(line) + "\n")
         if log_fn is not None:
             log_fn(line)
-        if index % state_every == 0 or index == n_ckpt - 1:
+        if due(index):
             # After the log line: a kill between the two only repeats this chunk on resume.
             store.save(index, run, {"checkpoint": index, "env_step": step, "wall_s": line["wall_s"]})
+            last_save = time.time()
         return line
 
     if start == 0:
         run, m = warmup(run, jax.random.fold_in(k_run, 0), jnp.int32(-1))
         line = record(0, cfg.random_steps, m)
         start = 1
-    end = n_ckpt if stop_after is None else min(n_ckpt, start + stop_after)
     for k in range(start, end):
         # Chunk k's rows are tagged with checkpoint k-1: the params that started collecting them.
         run, m = chunk(run, jax.random.fold_in(k_run, k), jnp.int32(k - 1))
