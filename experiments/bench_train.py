@@ -2,9 +2,10 @@
 
 Times ``jit(lax.scan(vmap(update)))`` over ``--updates`` updates on random data of the task's widths
 (batches sampled per seed from one shared dataset, as in training). +COCOA includes the anchor
-computation (real ``cocoa.anchors`` rollout through a random-init anchor seeker and a random-init
-``cocoa_jax.dynamics`` forward ensemble, h = ``--horizon``) for s and s' in every update, or, with
-``--anchor_mode=precomputed``, gathers anchors precomputed once for the whole dataset.
+anchors: by default (``--anchor_mode=precomputed``, as ``experiments.train`` runs) gathered from anchors
+precomputed once for the whole dataset; with ``--anchor_mode=online`` the real ``cocoa.anchors``
+rollout (random-init anchor seeker and ``cocoa_jax.dynamics`` forward ensemble, h = ``--horizon``)
+runs for s and s' in every update. The rows in BENCHMARKS.md up to 2026-12-12 used ``online``.
 
 Reported per (algo, variant, seeds): compile time, best-of-``--repeats`` run time, updates/s per seed and
 in aggregate, FLOPs per update from XLA's cost analysis of one vmapped update (the scan's own cost
@@ -44,8 +45,9 @@ flags.DEFINE_integer("batch_size", 256, "batch size per seed")
 flags.DEFINE_enum("env", "hopper", list(DIMS), "observation / action widths")
 flags.DEFINE_integer("dataset_size", 100_000, "rows of the random dataset (shared by all seeds)")
 flags.DEFINE_integer("horizon", 1, "anchor-seeking horizon h for +COCOA")
-flags.DEFINE_enum("anchor_mode", "online", ["online", "precomputed"],
-                  "online: anchors of s and s' computed in every update; precomputed: once for the dataset")
+flags.DEFINE_enum("anchor_mode", "precomputed", ["online", "precomputed"],
+                  "precomputed: anchors of every dataset s and s' once, gathered per batch (what "
+                  "experiments.train does by default); online: computed in every update")
 flags.DEFINE_enum("precision", "float32", ["float32", "tensorfloat32", "bfloat16"],
                   "jax.default_matmul_precision for tracing and running")
 flags.DEFINE_enum("compute_dtype", "float32", ["float32", "bfloat16"],
