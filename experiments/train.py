@@ -49,7 +49,8 @@ flags.DEFINE_enum("matmul_precision", "default", ["default", "float32", "tensorf
                   "jax_default_matmul_precision for training.")
 flags.DEFINE_enum("compute_dtype", "float32", ["float32", "bfloat16"],
                   "Network trunk compute dtype: float32 (reference) or bfloat16 (mixed precision; GPU).")
-flags.DEFINE_bool("deterministic_gpu", False, "XLA:GPU deterministic reductions/scatters (MJX physics is otherwise not run-to-run reproducible on a GPU; slower).")
+flags.DEFINE_bool("deterministic_gpu", False, "XLA:GPU deterministic reductions/scatters (MJX physics is "
+                  "otherwise not run-to-run reproducible on a GPU; slower).")
 flags.DEFINE_integer("stop_after", None, "Return after this many epochs (resume later with the same command).")
 
 

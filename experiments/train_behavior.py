@@ -35,7 +35,8 @@ flags.DEFINE_integer("state_every", None, "instead of --state_every_s: checkpoin
 flags.DEFINE_integer("stop_after", None, "return after this many chunks (the run stays resumable)")
 flags.DEFINE_integer("eval_episodes", 0, "in-training MJX eval episodes (0: off)")
 flags.DEFINE_integer("eval_every", 10, "checkpoints between in-training MJX evaluations")
-flags.DEFINE_bool("deterministic_gpu", False, "XLA:GPU deterministic reductions/scatters (MJX physics is otherwise not run-to-run reproducible on a GPU; slower).")
+flags.DEFINE_bool("deterministic_gpu", False, "XLA:GPU deterministic reductions/scatters (MJX physics is "
+                  "otherwise not run-to-run reproducible on a GPU; slower).")
 flags.DEFINE_bool("ship", False, "after training, evaluate in C MuJoCo and ship expert/medium/replay policies")
 flags.DEFINE_bool("ship_only", False, "skip training; select and ship from an existing --out")
 flags.DEFINE_integer("ship_episodes", 10, "C MuJoCo evaluation episodes per checkpoint")
