@@ -38,6 +38,11 @@ def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
     atomic_write_text(path, json.dumps(obj, indent=1))
 
 
+def config_diff(previous: dict, current: dict, ignore: tuple[str, ...] = ()) -> list[str]:
+    """Sorted keys whose values differ between a run's saved config and the one it is resumed with."""
+    return sorted(k for k in set(previous) | set(current) if k not in ignore and previous.get(k) != current.get(k))
+
+
 class CheckpointStore:
     """Numbered training checkpoints (pytree + JSON metadata) and named one-off ones (e.g. models)."""
 

@@ -36,7 +36,8 @@ from cocoa_jax import algos, data as data_lib
 from cocoa_jax.cocoa.anchors import precompute_dataset_anchors
 from cocoa_jax.cocoa.pipeline import CocoaPipelineConfig, fit_cocoa
 from cocoa_jax.sharding import seed_sharding
-from cocoa_jax.run_io import CheckpointStore, RunLogger, atomic_write_json, jsonable, plot_learning_curves
+from cocoa_jax.run_io import (CheckpointStore, RunLogger, atomic_write_json, config_diff, jsonable,
+                              plot_learning_curves)
 
 log = logging.getLogger(__name__)
 
@@ -215,9 +216,7 @@ def _check_resume_config(cfg: TrainConfig, workdir: pathlib.Path, store: Checkpo
     if not config_path.exists():
         raise ValueError(f"{config_path}: missing, but {store.directory} holds checkpoints; cannot tell "
                          f"which config they belong to (train into a new directory)")
-    previous = json.loads(config_path.read_text()).get("train", {})
-    diff = sorted(k for k in set(current) | set(previous)
-                  if k not in RESUME_FREE_FIELDS and previous.get(k) != current.get(k))
+    diff = config_diff(json.loads(config_path.read_text()).get("train", {}), current, ignore=RESUME_FREE_FIELDS)
     if diff:
         raise ValueError(f"{config_path}: the run in {workdir} was started with another TrainConfig "
                          f"(differs in {diff}); resume with the same settings or train into a new directory")
@@ -297,27 +296,22 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
                      "devices": [str(d) for d in jax.devices()], "seed_devices": placement.num_devices}
     atomic_write_json(workdir / "config.json", config_record)
     logger = RunLogger(workdir, cfg.num_seeds, resume_epoch=written_epoch)
-    by_epoch = {row["epoch"]: row for row in history}
 
-    def flush_curve():
-        """Evaluate the pending group in one call; fill in its rows' scores and write the held rows."""
+    def score_group():
+        """Evaluate the pending group in one call and fill in its rows' scores (they are all held)."""
         t0 = time.perf_counter()
-        pp = algo.policy_params(states)
         # MJX: the whole buffer (one compiled shape; spare slots are free at this batch). CPU: cost
         # grows with episodes, so only the pending slots.
         n = group.size if eval_backend == "mjx" else len(group.epochs)
-        actors = jax.tree.map(lambda b: b[:n], group.buffer)
-        stacked = algos.PolicyParams(actor=actors, cocoa=jax.tree.map(
-            lambda x: jnp.broadcast_to(x, (n,) + x.shape), pp.cocoa))
+        stacked = _stacked_policy(jax.tree.map(lambda b: b[:n], group.buffer), algo.policy_params(states))
         returns, scores = run_eval(stacked, jax.random.fold_in(k_eval, group.epochs[0]), 2)  # [n, S, E]
         timings["eval_s"] += time.perf_counter() - t0
-        for j, e in enumerate(group.epochs):
-            by_epoch[e]["score"] = scores[j].mean(-1).tolist()
-            by_epoch[e]["return"] = returns[j].mean(-1).tolist()
-        group.epochs = []
+        slot = {e: j for j, e in enumerate(group.epochs)}
         for row in held:
-            logger.write(row)
-        held.clear()
+            if row["epoch"] in slot:
+                row["score"] = scores[slot[row["epoch"]]].mean(-1).tolist()
+                row["return"] = returns[slot[row["epoch"]]].mean(-1).tolist()
+        group.epochs = []
 
     end_epoch = cfg.epochs if stop_after is None else min(cfg.epochs, start_epoch + stop_after)
     bar = _progress(progress, cfg.epochs, start_epoch, f"{cfg.algo}{'+cocoa' if cfg.cocoa else ''} {cfg.task}")
@@ -340,13 +334,12 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
                 snapshots = jax.tree.map(lambda buf, x: buf.at[slot].set(x), snapshots, actor)
             row = {"epoch": epoch, "metrics": {k: np.asarray(v).tolist() for k, v in metrics.items()}}
             history.append(row)
-            by_epoch[epoch] = row
             held.append(row)
             if epoch in eval_epochs:
                 group.add(epoch, algo.policy_params(states).actor)
             if group.full_at(epoch):
-                flush_curve()
-            elif not group.epochs:
+                score_group()
+            if not group.epochs:  # nothing waits for scores: the held rows go to the logs, in order
                 for r in held:
                     logger.write(r)
                 held.clear()
@@ -371,9 +364,7 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
 
     # The paper's metric: the last k epochs' policies, evaluated together in one call.
     t0 = time.perf_counter()
-    pp = algo.policy_params(states)
-    stacked = algos.PolicyParams(actor=snapshots, cocoa=jax.tree.map(
-        lambda x: jnp.broadcast_to(x, (last_k,) + x.shape), pp.cocoa))
+    stacked = _stacked_policy(snapshots, algo.policy_params(states))
     _, last_scores = run_eval(stacked, jax.random.fold_in(k_eval, cfg.epochs + 1), 2)  # [K, S, E]
     timings["eval_s"] += time.perf_counter() - t0
     per_seed = last_scores.mean(axis=(0, 2))
@@ -420,6 +411,13 @@ def _cocoa_template(cfg: TrainConfig, t: data_lib.Transitions):
         return CocoaState(seeker.init(k, jnp.zeros((1, obs_dim))), dynamics.init_model(k, fcfg))
 
     return jax.eval_shape(jax.vmap(one), jax.random.split(jax.random.key(0), cfg.num_seeds))
+
+
+def _stacked_policy(actors, pp: algos.PolicyParams) -> algos.PolicyParams:
+    """A [K, S] stack of actor snapshots with the (frozen) COCOA parameters broadcast alongside."""
+    k = jax.tree.leaves(actors)[0].shape[0]
+    return algos.PolicyParams(actor=actors, cocoa=jax.tree.map(lambda x: jnp.broadcast_to(x, (k,) + x.shape),
+                                                               pp.cocoa))
 
 
 def _eval_backend(cfg: TrainConfig) -> str:

@@ -1,7 +1,7 @@
 """Training-throughput benchmark: BC / CQL / IQL, alone and +COCOA, vmapped over seeds on one device.
 
 Times ``jit(lax.scan(vmap(update)))`` over ``--updates`` updates on random data of the task's widths
-(batches sampled per seed from one shared dataset, as in training). +COCOA includes the anchor
+(batches sampled per seed from one shared dataset, as in training). +COCOA's
 anchors: by default (``--anchor_mode=precomputed``, as ``experiments.train`` runs) gathered from anchors
 precomputed once for the whole dataset; with ``--anchor_mode=online`` the real ``cocoa.anchors``
 rollout (random-init anchor seeker and ``cocoa_jax.dynamics`` forward ensemble, h = ``--horizon``)

@@ -35,7 +35,7 @@ from flax.training.train_state import TrainState
 from cocoa_jax import envs as envs_lib
 from cocoa_jax import networks
 from cocoa_jax.behavior import policy_io
-from cocoa_jax.run_io import CheckpointStore, atomic_write_text
+from cocoa_jax.run_io import CheckpointStore, atomic_write_text, config_diff
 
 Array = jax.Array
 
@@ -386,10 +386,9 @@ def train(cfg: SACConfig, out_dir: str | pathlib.Path, log_fn: Callable[[dict], 
     start, wall_offset, line = 0, 0.0, None
     if store.latest_step() is not None:
         # Config first: other shapes (buffer_size, num_envs) would otherwise fail inside orbax's restore.
-        previous = json.loads(config_path.read_text()) if config_path.exists() else None
-        current = json.loads(config_text)
-        if previous != current:
-            diff = sorted(k for k in current if previous is None or previous.get(k) != current[k])
+        previous = json.loads(config_path.read_text()) if config_path.exists() else {}
+        diff = config_diff(previous, json.loads(config_text))
+        if diff:
             raise ValueError(f"{config_path}: the run in {out} was started with another SACConfig (differs in "
                              f"{diff}); resume with the same settings or train into a new directory")
         run, meta = store.restore_latest(run)
