@@ -56,6 +56,8 @@ flags.DEFINE_integer("unroll", 1, "lax.scan unroll factor of the update loop (fe
 flags.DEFINE_integer("repeats", 3, "timed runs per config (best is reported)")
 flags.DEFINE_bool("tiny", False, "tiny networks and dynamics (CPU smoke run)")
 flags.DEFINE_string("out", "", "write results as JSON here")
+flags.DEFINE_string("profile_dir", "", "also trace one more timed run per config here (jax.profiler, perfetto JSON) "
+                    "and report its GPU kernels per update and device-busy fraction (experiments.trace_stats)")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -140,6 +142,26 @@ def _peak_bytes() -> int | None:
     return None if not stats else stats.get("peak_bytes_in_use")
 
 
+def _profile(compiled, states, data, anchors, seed_keys, tag: str) -> dict | None:
+    """Trace one more run; kernel counts and busy time per update from its perfetto JSON (GPU only)."""
+    from experiments import trace_stats
+
+    directory = os.path.join(FLAGS.profile_dir, tag)
+    keys = jax.vmap(lambda k: jax.random.fold_in(k, 99))(seed_keys)
+    with jax.profiler.trace(directory, create_perfetto_trace=True):
+        out = compiled(states, data, anchors, keys)
+        jax.block_until_ready(out)
+    path = trace_stats.find_perfetto_trace(directory)
+    if path is None:
+        return None
+    stats = trace_stats.device_kernel_stats(path)
+    if stats is None:
+        return {"path": path}
+    return {"path": path, **stats, "kernels_per_update": stats["kernels"] / FLAGS.updates,
+            "busy_us_per_update": stats["busy_us"] / FLAGS.updates,
+            "span_us_per_update": stats["span_us"] / FLAGS.updates}
+
+
 # --------------------------------------------------------------------------------------------------
 # One configuration
 # --------------------------------------------------------------------------------------------------
@@ -189,6 +211,10 @@ def bench_one(name: str, variant: str, num_seeds: int) -> dict:
             jax.block_until_ready((states, m))
             times.append(time.perf_counter() - t0)
 
+        trace = None
+        if FLAGS.profile_dir:
+            trace = _profile(compiled, states, data, anchors, seed_keys, f"{name}_{variant}_S{num_seeds}")
+
     best = min(times)
     finite = bool(all(np.isfinite(np.asarray(v)).all() for v in m.values()))
     row = {
@@ -206,6 +232,7 @@ def bench_one(name: str, variant: str, num_seeds: int) -> dict:
         "program_arg_mb": None if mem is None else mem.argument_size_in_bytes / 2**20,
         "peak_bytes_in_use_so_far": _peak_bytes(),
         "metrics_finite": finite,
+        "trace": trace,
         # last update's metrics, seed-mean: compare precisions on the same data, keys and update count
         "final_metrics": {k: float(np.mean(np.asarray(v))) for k, v in m.items()},
     }

@@ -1,0 +1,74 @@
+"""GPU kernel statistics from a ``jax.profiler`` perfetto trace (Chrome JSON trace events).
+
+Tells a launch-bound program from a compute-bound one: how many kernels ran, how long the device was
+busy (the union of kernel intervals over all streams) and over what span. ``busy / span`` near 1 means
+the GPU never waited for the host or for launches; a small fraction with many short kernels means the
+program is bound by launch latency, not FLOPs or memory.
+"""
+
+from __future__ import annotations
+
+import collections
+import glob
+import gzip
+import json
+import os
+
+
+def find_perfetto_trace(directory: str) -> str | None:
+    """The newest ``perfetto_trace.json.gz`` that ``jax.profiler.trace`` wrote under ``directory``."""
+    paths = glob.glob(os.path.join(directory, "**", "perfetto_trace.json.gz"), recursive=True)
+    return max(paths, key=os.path.getmtime) if paths else None
+
+
+def _is_device_process(name: str) -> bool:
+    n = name.lower()
+    return "/device:gpu" in n or "gpu:" in n or n.startswith("/device:")
+
+
+def device_kernel_stats(path: str, top: int = 12) -> dict | None:
+    """Kernels on the device's stream threads: count, busy time, span, and the longest kernels by total time.
+
+    ``None`` when the trace has no device stream (a CPU run). Times are in microseconds.
+    """
+    opener = gzip.open if path.endswith(".gz") else open
+    with opener(path, "rt") as f:
+        trace = json.load(f)
+    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    procs, threads = {}, {}
+    for e in events:
+        if e.get("ph") != "M":
+            continue
+        if e.get("name") == "process_name":
+            procs[e["pid"]] = e.get("args", {}).get("name", "")
+        elif e.get("name") == "thread_name":
+            threads[(e["pid"], e.get("tid"))] = e.get("args", {}).get("name", "")
+    device_pids = {pid for pid, name in procs.items() if _is_device_process(name)}
+    # Stream threads hold the kernels; other device lines ("XLA Ops", "XLA Modules", "Steps") are
+    # derived views of the same time and would double count.
+    stream = {key for key, name in threads.items() if key[0] in device_pids and name.lower().startswith("stream")}
+    intervals, by_name = [], collections.defaultdict(float)
+    for e in events:
+        if e.get("ph") != "X" or (e.get("pid"), e.get("tid")) not in stream:
+            continue
+        start, dur = float(e["ts"]), float(e.get("dur", 0.0))
+        intervals.append((start, start + dur))
+        by_name[e.get("name", "?")] += dur
+    if not intervals:
+        return None
+    intervals.sort()
+    busy, (cur_s, cur_e) = 0.0, intervals[0]
+    for s, e in intervals[1:]:
+        if s > cur_e:
+            busy += cur_e - cur_s
+            cur_s, cur_e = s, e
+        else:
+            cur_e = max(cur_e, e)
+    busy += cur_e - cur_s
+    # the span ends at the latest end, which need not be the last-starting kernel's
+    span = max(e for _, e in intervals) - intervals[0][0]
+    longest = sorted(by_name.items(), key=lambda kv: -kv[1])[:top]
+    return {"kernels": len(intervals), "busy_us": busy, "span_us": span,
+            "busy_fraction": busy / span if span > 0 else None,
+            "mean_kernel_us": sum(e - s for s, e in intervals) / len(intervals),
+            "top_kernels_us": [[n, t] for n, t in longest]}

@@ -1,0 +1,51 @@
+"""experiments.trace_stats on a hand-made perfetto trace with a known answer."""
+
+import gzip
+import json
+
+import pytest
+
+from experiments import trace_stats
+
+
+def _write(tmp_path, events):
+    d = tmp_path / "plugins" / "profile" / "run1"
+    d.mkdir(parents=True)
+    path = d / "perfetto_trace.json.gz"
+    with gzip.open(path, "wt") as f:
+        json.dump({"traceEvents": events}, f)
+    return str(tmp_path)
+
+
+def test_kernel_stats_counts_stream_kernels_and_merges_overlaps(tmp_path):
+    meta = [
+        {"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/host:CPU"}},
+        {"ph": "M", "name": "process_name", "pid": 2, "args": {"name": "/device:GPU:0"}},
+        {"ph": "M", "name": "thread_name", "pid": 2, "tid": 7, "args": {"name": "Stream #7(Compute)"}},
+        {"ph": "M", "name": "thread_name", "pid": 2, "tid": 8, "args": {"name": "Stream #8(MemcpyD2D)"}},
+        {"ph": "M", "name": "thread_name", "pid": 2, "tid": 9, "args": {"name": "XLA Ops"}},
+    ]
+    events = meta + [
+        {"ph": "X", "pid": 2, "tid": 7, "name": "gemm", "ts": 0, "dur": 10},
+        {"ph": "X", "pid": 2, "tid": 8, "name": "copy", "ts": 5, "dur": 10},   # overlaps gemm: busy 0-15
+        {"ph": "X", "pid": 2, "tid": 7, "name": "gemm", "ts": 40, "dur": 10},  # busy 40-50
+        {"ph": "X", "pid": 2, "tid": 7, "name": "fusion", "ts": 90, "dur": 10},  # busy 90-100
+        {"ph": "X", "pid": 2, "tid": 9, "name": "gemm-op", "ts": 0, "dur": 100},  # derived line: ignored
+        {"ph": "X", "pid": 1, "tid": 1, "name": "host", "ts": 0, "dur": 500},     # host: ignored
+    ]
+    path = trace_stats.find_perfetto_trace(_write(tmp_path, events))
+    s = trace_stats.device_kernel_stats(path)
+    assert s["kernels"] == 4
+    assert s["busy_us"] == pytest.approx(35.0)
+    assert s["span_us"] == pytest.approx(100.0)
+    assert s["busy_fraction"] == pytest.approx(0.35)
+    assert s["mean_kernel_us"] == pytest.approx(10.0)
+    assert s["top_kernels_us"][0] == ["gemm", 20.0]
+
+
+def test_kernel_stats_is_none_without_a_device(tmp_path):
+    events = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/host:CPU"}},
+              {"ph": "X", "pid": 1, "tid": 1, "name": "host", "ts": 0, "dur": 5}]
+    path = trace_stats.find_perfetto_trace(_write(tmp_path, events))
+    assert trace_stats.device_kernel_stats(path) is None
+    assert trace_stats.find_perfetto_trace(str(tmp_path / "nothing")) is None
