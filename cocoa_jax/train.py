@@ -9,8 +9,9 @@ Data flow::
 * One seed axis, leading, on every state leaf. Seed i's randomness is ``fold_in(seed_key_i, epoch)``,
   so a run resumed from a checkpoint continues to exactly the results of an uninterrupted run.
 * Evaluation runs in MJX, batched over seeds × episodes and over policy snapshots (MJX is
-  latency-bound: 10 snapshots cost about one): a sparse learning curve every ``eval_every`` epochs,
-  whose snapshots are evaluated ``eval_group`` at a time (their rows are logged when scored), and the
+  latency-bound: up to ~1,000 episodes cost about what 40 do): a sparse learning curve every
+  ``eval_every`` epochs, whose snapshots are evaluated ``eval_group`` at a time (their rows are logged
+  when scored; by default enough for ~1,024 episodes per call), and the
   paper's metric — the mean over the last ``last_k`` epochs — by keeping those epochs' actor
   parameters and evaluating them together in one call at the end.
 * Orbax checkpoints every ``checkpoint_every`` epochs and at the end (atomic); logs are per-seed
@@ -43,6 +44,7 @@ log = logging.getLogger(__name__)
 
 
 EVAL_BACKENDS = ("auto", "mjx", "cpu")
+MJX_EVAL_BATCH = 1024  # episodes per MJX evaluation call the automatic eval_group aims for
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,9 +62,10 @@ class TrainConfig:
     batch_size: int = 256
     eval_episodes: int = 10
     eval_every: int = 10  # learning-curve evaluation every this many epochs (before the final window)
-    # Learning-curve evaluations batched into one call: MJX evaluation is latency-bound (10 snapshots
-    # cost about what one does), so the curve's scores are logged when a group of this many is full.
-    eval_group: int = 10
+    # Learning-curve evaluations batched into one call: MJX evaluation is latency-bound (a step of
+    # 1,024 episodes costs about what a step of 40 does), so the curve's scores are logged when a group
+    # of this many is full. None: ``curve_group_size`` picks it (see there).
+    eval_group: int | None = None
     last_k: int = 10  # the paper's score: mean over the last k epochs' evaluations
     checkpoint_every: int = 10
     precompute_anchors: bool = True  # +COCOA: anchors of all dataset s, s' once (same values as on the fly)
@@ -86,6 +89,8 @@ class TrainConfig:
         data_lib.parse_task(self.task)
         for name in ("num_seeds", "epochs", "steps_per_epoch", "batch_size", "eval_episodes", "eval_every",
                      "eval_group", "last_k", "checkpoint_every"):
+            if name == "eval_group" and self.eval_group is None:
+                continue
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
 
@@ -96,6 +101,19 @@ class TrainConfig:
             overrides.setdefault("steps_per_epoch", self.steps_per_epoch)
         cfg = algos.paper_config(self.algo, self.task, cocoa=self.cocoa, **overrides)
         return cfg.with_compute_dtype(self.compute_dtype)
+
+    def curve_group_size(self, eval_backend: str) -> int:
+        """``eval_group``, or when None: 10 with the CPU evaluator (its cost grows with episodes, so
+        batching gains nothing and smaller groups log sooner); with MJX enough snapshots for at least
+        ``MJX_EVAL_BATCH`` episodes per call, at least 10, at most the run's curve evaluations. On an
+        H200, hopper's MJX step costs 11.5 ms for 40 episodes and 15.5 ms for 1,024 (BENCHMARKS.md), and
+        4 seeds × 10 episodes × groups of 10 made evaluation 51 % of a 1M-update IQL run."""
+        if self.eval_group is not None:
+            return self.eval_group
+        if eval_backend == "cpu":
+            return 10
+        wanted = max(10, math.ceil(MJX_EVAL_BATCH / (self.num_seeds * self.eval_episodes)))
+        return max(1, min(wanted, len(self.eval_epochs())))
 
     def eval_epochs(self) -> list[int]:
         """1-based epochs with a learning-curve evaluation (the last k are evaluated at the end)."""
@@ -198,6 +216,19 @@ class CurveGroup:
         return bool(self.epochs) and (len(self.epochs) == self.size or epoch == self.last_epoch)
 
 
+def _resolve_eval_group(cfg: TrainConfig, workdir: pathlib.Path) -> TrainConfig:
+    """Fix ``eval_group`` for this run: the value a resumed run started with (its checkpoints hold
+    groups of that size), else ``curve_group_size`` of this backend. config.json records the result."""
+    if cfg.eval_group is not None:
+        return cfg
+    config_path = workdir / "config.json"
+    if config_path.exists():
+        saved = json.loads(config_path.read_text()).get("train", {}).get("eval_group")
+        if isinstance(saved, int):
+            return dataclasses.replace(cfg, eval_group=saved)
+    return dataclasses.replace(cfg, eval_group=cfg.curve_group_size(_eval_backend(cfg)))
+
+
 # TrainConfig fields a resumed run may change: they do not touch the results.
 RESUME_FREE_FIELDS = ("checkpoint_every", "shard_seeds")
 
@@ -231,6 +262,7 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     """
     workdir = pathlib.Path(workdir).expanduser()
     workdir.mkdir(parents=True, exist_ok=True)
+    cfg = _resolve_eval_group(cfg, workdir)
     task = data_lib.parse_task(cfg.task)
     algo_cfg = cfg.algo_config()
     timings: dict[str, float] = {"compile_s": 0.0, "train_s": 0.0, "eval_s": 0.0, "cocoa_fit_s": 0.0}

@@ -57,7 +57,7 @@ def _final_states(cfg, workdir, act_dim=3, obs_dim=11):
         return jax.eval_shape(lambda s: jax.tree.map(lambda x: jax.numpy.zeros((n,) + x.shape, x.dtype),
                                                      algo.policy_params(s).actor), template)
     tree, meta = CheckpointStore(workdir / "checkpoints").restore_latest(
-        {"states": template, "snapshots": stack(last_k), "curve": stack(cfg.eval_group)})
+        {"states": template, "snapshots": stack(last_k), "curve": stack(cfg.curve_group_size("cpu"))})
     return tree["states"], meta
 
 
@@ -112,6 +112,33 @@ def test_grouped_curve_evaluation_resumes_mid_group(hopper_file, tmp_path):
     b, _ = _final_states(ungrouped, tmp_path / "ungrouped")
     jax.tree.map(np.testing.assert_array_equal, a, b)
     assert [r["metrics"] for r in _rows(tmp_path / "ungrouped")] == [r["metrics"] for r in rows]
+
+
+def test_automatic_eval_group():
+    run = dict(task="hopper-medium-v2", epochs=1000, eval_every=10, last_k=10, eval_episodes=10)
+    assert len(TrainConfig(**run).eval_epochs()) == 99  # epochs 10..990; 991-1000 are the last-k window
+    assert TrainConfig(num_seeds=4, **run).curve_group_size("mjx") == 26  # ceil(1024 / 40)
+    assert TrainConfig(num_seeds=16, **run).curve_group_size("mjx") == 10  # 640 episodes already; floor 10
+    assert TrainConfig(num_seeds=1, **run).curve_group_size("mjx") == 99  # capped at the curve's evaluations
+    assert TrainConfig(num_seeds=4, **run).curve_group_size("cpu") == 10
+    assert TrainConfig(num_seeds=4, eval_group=3, **run).curve_group_size("mjx") == 3
+    assert TrainConfig(num_seeds=1, epochs=5, eval_every=10, last_k=1).curve_group_size("mjx") == 1
+    with pytest.raises(ValueError, match="eval_group"):
+        TrainConfig(eval_group=0)
+
+
+def test_resume_keeps_the_started_eval_group(hopper_file, tmp_path):
+    # A run started with groups of 2 resumes with the default (None) in groups of 2, whatever the
+    # backend would pick now, and records the size it used.
+    cfg = _cfg(hopper_file, epochs=8, eval_group=2, checkpoint_every=3)
+    train(cfg, tmp_path / "straight", progress=False)
+    train(cfg, tmp_path / "resumed", progress=False, stop_after=3)
+    train(_cfg(hopper_file, epochs=8, checkpoint_every=3), tmp_path / "resumed", progress=False)
+    assert _rows(tmp_path / "resumed") == _rows(tmp_path / "straight")
+    saved = json.loads((tmp_path / "resumed" / "config.json").read_text())["train"]
+    assert saved["eval_group"] == 2
+    train(_cfg(hopper_file, epochs=2, eval_every=100), tmp_path / "fresh", progress=False)
+    assert json.loads((tmp_path / "fresh" / "config.json").read_text())["train"]["eval_group"] == 10
 
 
 def test_vmapped_seeds_equal_seeds_run_alone(hopper_file, tmp_path):
