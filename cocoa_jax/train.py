@@ -400,6 +400,9 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     _, last_scores = run_eval(stacked, jax.random.fold_in(k_eval, cfg.epochs + 1), 2)  # [K, S, E]
     timings["eval_s"] += time.perf_counter() - t0
     per_seed = last_scores.mean(axis=(0, 2))
+    # CORL's "best": each seed's maximum over every evaluation (curve and last k), then the seed mean.
+    every_eval = [h["score"] for h in history if h.get("score") is not None] + list(last_scores.mean(axis=2))
+    best_per_seed = np.max(np.asarray(every_eval, np.float64), axis=0)
     summary = {
         "complete": True,
         "algo": cfg.algo, "cocoa": cfg.cocoa, "task": cfg.task, "num_seeds": cfg.num_seeds,
@@ -407,6 +410,8 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
         "last_k": last_k, "last_k_score_per_seed": per_seed.tolist(),
         "last_k_score_mean": float(per_seed.mean()), "last_k_score_std": float(per_seed.std()),
         "last_k_score_per_epoch": last_scores.mean(axis=2).tolist(),  # [K, S]
+        "best_score_per_seed": best_per_seed.tolist(), "best_score_mean": float(best_per_seed.mean()),
+        "best_score_std": float(best_per_seed.std()),
         "data": data_info, "timings": timings,
         "updates_per_s_per_seed": (cfg.steps_per_epoch * max(0, end_epoch - start_epoch - 1) / timings["train_s"]
                                    if timings["train_s"] > 0 else None),

@@ -113,6 +113,9 @@ def format_summary(summary: dict) -> str:
     lines = [f"{name} on {summary['task']}: last-{summary['last_k']} normalised score "
              f"{summary['last_k_score_mean']:.1f} ± {summary['last_k_score_std']:.1f}"]
     lines += [f"  seed {i}: {s:.1f}" for i, s in enumerate(summary["last_k_score_per_seed"])]
+    if "best_score_mean" in summary:  # summaries written before it existed lack it
+        lines.append(f"  best over evaluations (CORL's 'best'): {summary['best_score_mean']:.1f} ± "
+                     f"{summary['best_score_std']:.1f}")
     t = summary["timings"]
     lines.append(f"  time: compile {t['compile_s']:.0f} s, train {t['train_s']:.0f} s, eval {t['eval_s']:.0f} s, "
                  f"COCOA models {t['cocoa_fit_s']:.0f} s")

@@ -77,6 +77,11 @@ def test_kill_and_resume_equals_straight_run(hopper_file, tmp_path):
 
     assert _rows(tmp_path / "resumed") == _rows(tmp_path / "straight")  # metrics, scores, every epoch
     assert resumed["last_k_score_per_seed"] == straight["last_k_score_per_seed"]
+    assert resumed["best_score_per_seed"] == straight["best_score_per_seed"]
+    # "best" (CORL's protocol): per seed, the maximum over the curve's and the last k evaluations.
+    evals = [r["score"] for r in _rows(tmp_path / "straight") if "score" in r] + straight["last_k_score_per_epoch"]
+    np.testing.assert_allclose(straight["best_score_per_seed"], np.max(evals, axis=0))
+    assert len(evals) == 2  # epoch 2 (curve) and epoch 4 (last k = 1)
     a, _ = _final_states(cfg, tmp_path / "straight")
     b, meta = _final_states(cfg, tmp_path / "resumed")
     assert meta["epoch"] == 4
