@@ -45,6 +45,9 @@ log = logging.getLogger(__name__)
 
 EVAL_BACKENDS = ("auto", "mjx", "cpu")
 MJX_EVAL_BATCH = 1024  # episodes per MJX evaluation call the automatic eval_group aims for
+# The automatic eval_group keeps its [G, S] actor buffer (on the device and in every checkpoint) under
+# this: CQL+COCOA's 8192-wide actor is 19 MB a seed, so 4 seeds get groups of 3, not 26.
+MAX_CURVE_BUFFER_BYTES = 256 * 2**20
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,18 +105,23 @@ class TrainConfig:
         cfg = algos.paper_config(self.algo, self.task, cocoa=self.cocoa, **overrides)
         return cfg.with_compute_dtype(self.compute_dtype)
 
-    def curve_group_size(self, eval_backend: str) -> int:
+    def curve_group_size(self, eval_backend: str, actor_bytes: int = 0) -> int:
         """``eval_group``, or when None: 10 with the CPU evaluator (its cost grows with episodes, so
         batching gains nothing and smaller groups log sooner); with MJX enough snapshots for at least
         ``MJX_EVAL_BATCH`` episodes per call, at least 10, at most the run's curve evaluations. On an
         H200, hopper's MJX step costs 11.5 ms for 40 episodes and 15.5 ms for 1,024 (BENCHMARKS.md), and
-        4 seeds × 10 episodes × groups of 10 made evaluation 51 % of a 1M-update IQL run."""
+        4 seeds × 10 episodes × groups of 10 made evaluation 51 % of a 1M-update IQL run. Either way
+        the group's actors (``actor_bytes`` per seed) stay under ``MAX_CURVE_BUFFER_BYTES``."""
         if self.eval_group is not None:
             return self.eval_group
         if eval_backend == "cpu":
-            return 10
-        wanted = max(10, math.ceil(MJX_EVAL_BATCH / (self.num_seeds * self.eval_episodes)))
-        return max(1, min(wanted, len(self.eval_epochs())))
+            wanted = 10
+        else:
+            wanted = max(10, math.ceil(MJX_EVAL_BATCH / (self.num_seeds * self.eval_episodes)))
+            wanted = min(wanted, len(self.eval_epochs()))
+        if actor_bytes > 0:
+            wanted = min(wanted, MAX_CURVE_BUFFER_BYTES // (self.num_seeds * actor_bytes))
+        return max(1, wanted)
 
     def eval_epochs(self) -> list[int]:
         """1-based epochs with a learning-curve evaluation (the last k are evaluated at the end)."""
@@ -216,7 +224,7 @@ class CurveGroup:
         return bool(self.epochs) and (len(self.epochs) == self.size or epoch == self.last_epoch)
 
 
-def _resolve_eval_group(cfg: TrainConfig, workdir: pathlib.Path) -> TrainConfig:
+def _resolve_eval_group(cfg: TrainConfig, workdir: pathlib.Path, actor_bytes: int) -> TrainConfig:
     """Fix ``eval_group`` for this run: the value a resumed run started with (its checkpoints hold
     groups of that size), else ``curve_group_size`` of this backend. config.json records the result."""
     if cfg.eval_group is not None:
@@ -226,7 +234,7 @@ def _resolve_eval_group(cfg: TrainConfig, workdir: pathlib.Path) -> TrainConfig:
         saved = json.loads(config_path.read_text()).get("train", {}).get("eval_group")
         if isinstance(saved, int):
             return dataclasses.replace(cfg, eval_group=saved)
-    return dataclasses.replace(cfg, eval_group=cfg.curve_group_size(_eval_backend(cfg)))
+    return dataclasses.replace(cfg, eval_group=cfg.curve_group_size(_eval_backend(cfg), actor_bytes))
 
 
 # TrainConfig fields a resumed run may change: they do not touch the results.
@@ -262,7 +270,6 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     """
     workdir = pathlib.Path(workdir).expanduser()
     workdir.mkdir(parents=True, exist_ok=True)
-    cfg = _resolve_eval_group(cfg, workdir)
     task = data_lib.parse_task(cfg.task)
     algo_cfg = cfg.algo_config()
     timings: dict[str, float] = {"compile_s": 0.0, "train_s": 0.0, "eval_s": 0.0, "cocoa_fit_s": 0.0}
@@ -284,6 +291,7 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     k_eval, k_cocoa = jax.random.split(jax.random.fold_in(root, 2**31 - 1))  # shared by all seeds
 
     store = CheckpointStore(workdir / "checkpoints")
+    cfg = _resolve_eval_group(cfg, workdir, _actor_bytes(cfg, obs_dim, act_dim, algo_cfg))
     _check_resume_config(cfg, workdir, store)
     cocoa_state, cocoa_info = None, {}
     if cfg.cocoa:
@@ -448,6 +456,13 @@ def _cocoa_template(cfg: TrainConfig, t: data_lib.Transitions):
         return CocoaState(seeker.init(k, jnp.zeros((1, obs_dim))), dynamics.init_model(k, fcfg))
 
     return jax.eval_shape(jax.vmap(one), jax.random.split(jax.random.key(0), cfg.num_seeds))
+
+
+def _actor_bytes(cfg: TrainConfig, obs_dim: int, act_dim: int, algo_cfg: algos.AlgoConfig) -> int:
+    """Bytes of one seed's actor parameters (shapes only; nothing is initialised)."""
+    algo = _algorithm(cfg.algo, obs_dim, act_dim, algo_cfg)
+    shapes = jax.eval_shape(lambda k: algo.policy_params(algo.init(k, None)).actor, jax.random.key(0))
+    return int(sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(shapes)))
 
 
 def _stacked_policy(actors, pp: algos.PolicyParams) -> algos.PolicyParams:

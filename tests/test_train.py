@@ -128,6 +128,11 @@ def test_automatic_eval_group():
     assert TrainConfig(num_seeds=4, **run).curve_group_size("cpu") == 10
     assert TrainConfig(num_seeds=4, eval_group=3, **run).curve_group_size("mjx") == 3
     assert TrainConfig(num_seeds=1, epochs=5, eval_every=10, last_k=1).curve_group_size("mjx") == 1
+    # The group's actors stay under MAX_CURVE_BUFFER_BYTES (256 MiB): 4 seeds x 20 MiB -> 3 snapshots.
+    assert TrainConfig(num_seeds=4, **run).curve_group_size("mjx", actor_bytes=20 * 2**20) == 3
+    assert TrainConfig(num_seeds=4, **run).curve_group_size("cpu", actor_bytes=20 * 2**20) == 3
+    assert TrainConfig(num_seeds=4, **run).curve_group_size("mjx", actor_bytes=250_000) == 26  # IQL's actor
+    assert TrainConfig(num_seeds=4, eval_group=7, **run).curve_group_size("mjx", actor_bytes=2**30) == 7
     with pytest.raises(ValueError, match="eval_group"):
         TrainConfig(eval_group=0)
 
