@@ -72,3 +72,31 @@ def device_kernel_stats(path: str, top: int = 12) -> dict | None:
             "busy_fraction": busy / span if span > 0 else None,
             "mean_kernel_us": sum(e - s for s, e in intervals) / len(intervals),
             "top_kernels_us": [[n, t] for n, t in longest]}
+
+
+def main(argv: list[str]) -> int:
+    """``python -m experiments.trace_stats DIR [UPDATES]``: print the stats of the newest trace under DIR."""
+    if len(argv) not in (2, 3):
+        print("usage: python -m experiments.trace_stats TRACE_DIR [UPDATES_IN_THE_TRACE]")
+        return 2
+    path = find_perfetto_trace(argv[1])
+    if path is None:
+        print(f"{argv[1]}: no perfetto_trace.json.gz below it (trace with create_perfetto_trace=True)")
+        return 1
+    stats = device_kernel_stats(path)
+    if stats is None:
+        print(f"{path}: no device stream in the trace (a CPU run?)")
+        return 1
+    per = int(argv[2]) if len(argv) == 3 else 1
+    print(f"{path}\n  kernels {stats['kernels']} ({stats['kernels'] / per:.1f} per update), mean "
+          f"{stats['mean_kernel_us']:.2f} us, busy {stats['busy_us'] / per:.1f} us of a {stats['span_us'] / per:.1f} us "
+          f"span per update ({100 * stats['busy_fraction']:.0f} % busy)")
+    for name, us in stats["top_kernels_us"]:
+        print(f"  {us / per:9.2f} us/update  {name}")
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    raise SystemExit(main(sys.argv))

@@ -35,6 +35,7 @@ def test_kernel_stats_counts_stream_kernels_and_merges_overlaps(tmp_path):
     ]
     path = trace_stats.find_perfetto_trace(_write(tmp_path, events))
     s = trace_stats.device_kernel_stats(path)
+    assert trace_stats.main(["trace_stats", str(tmp_path), "2"]) == 0  # the CLI: per-update numbers
     assert s["kernels"] == 4
     assert s["busy_us"] == pytest.approx(35.0)
     assert s["span_us"] == pytest.approx(100.0)
@@ -49,3 +50,4 @@ def test_kernel_stats_is_none_without_a_device(tmp_path):
     path = trace_stats.find_perfetto_trace(_write(tmp_path, events))
     assert trace_stats.device_kernel_stats(path) is None
     assert trace_stats.find_perfetto_trace(str(tmp_path / "nothing")) is None
+    assert trace_stats.main(["trace_stats", str(tmp_path)]) == 1
