@@ -24,6 +24,8 @@ flags.DEFINE_integer("seed", 0, "collection seed")
 flags.DEFINE_integer("num_envs", 16, "C MuJoCo envs stepped together per dataset")
 flags.DEFINE_string("out", None, "output folder (default: the cocoa_jax dataset cache)")
 flags.DEFINE_integer("workers", 1, "datasets generated in parallel processes")
+flags.DEFINE_integer("collect_workers", None, "processes collecting one dataset (default: one per core up to 8 "
+                     "for >= 200k rows; used only with --workers=1); the files do not depend on it")
 flags.DEFINE_bool("check", True, "run the replay check on every dataset")
 flags.DEFINE_string("policy_dir", None, "behaviour policies to collect with (default: the shipped ones)")
 flags.DEFINE_string("d4rl_dir", None, "folder of real D4RL files to summarise next to ours (optional)")
@@ -31,10 +33,13 @@ flags.DEFINE_string("d4rl_dir", None, "folder of real D4RL files to summarise ne
 
 def _one(task):
     from cocoa_jax.datasets import check_dataset, dataset_summary, get_dataset
+    from cocoa_jax.datasets.registry import default_workers
 
     t0 = time.time()
     path, source = get_dataset(task, FLAGS.size, FLAGS.out, progress=FLAGS.workers == 1, seed=FLAGS.seed,
-                               num_envs=FLAGS.num_envs, prefer_d4rl=False, policy_dir=FLAGS.policy_dir)
+                               num_envs=FLAGS.num_envs, prefer_d4rl=False, policy_dir=FLAGS.policy_dir,
+                               workers=1 if FLAGS.workers > 1 else (
+                                   default_workers(FLAGS.size) if FLAGS.collect_workers is None else FLAGS.collect_workers))
     row = {"task": task, "path": str(path), "source": source, "generate_s": round(time.time() - t0, 1)}
     row |= dataset_summary(path)
     if FLAGS.check:

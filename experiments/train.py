@@ -99,6 +99,10 @@ def main(argv):
     from cocoa_jax.data import DatasetError
 
     try:
+        if cfg.dataset is None:  # a first-use generation collects in parallel here (a guarded __main__)
+            from cocoa_jax.datasets.registry import default_workers, get_dataset
+
+            get_dataset(cfg.task, size=cfg.dataset_size, workers=default_workers(cfg.dataset_size))
         summary = train(cfg, FLAGS.workdir, stop_after=FLAGS.stop_after)
     except DatasetError as e:  # a bad or mismatched dataset: the message names file, key and expectation
         raise SystemExit(f"error: {e}") from None

@@ -84,10 +84,34 @@ def test_budget_mode_cuts_iterations_with_timeouts():
     assert scaled == [(0, 7), (1, 3)]
 
 
+def test_parallel_collection_equals_serial(tmp_path):
+    # Each unit's rows depend only on its index, so worker processes (chunks of units, concatenated
+    # in order) and the number of envs per process change nothing, in both modes.
+    _ship_fake(tmp_path)
+    policy, _ = policy_io.load_policy("hopper", "medium", tmp_path)
+    cfg = CollectConfig("hopper", num_envs=2, max_episode_steps=40)
+    serial = collect(CollectConfig("hopper", num_envs=3, max_episode_steps=40), [policy], num_transitions=900)
+    parallel = collect(cfg, [policy], num_transitions=900, workers=2)
+    budgets = [(0, 30), (1, 45), (0, 7), (1, 60), (0, 33)]
+    serial_b = collect(cfg, [None, policy], budgets=budgets)
+    parallel_b = collect(cfg, [None, policy], budgets=budgets, workers=2)
+    for a, b in ((serial, parallel), (serial_b, parallel_b)):
+        assert a.keys() == b.keys()
+        for k in a:
+            assert a[k].dtype == b[k].dtype
+            np.testing.assert_array_equal(a[k], b[k])
+    assert len(parallel["rewards"]) == 900 and len(parallel_b["rewards"]) == 175
+    assert serial["terminals"].any() and serial["timeouts"].any()  # both episode ends are exercised
+    with pytest.raises(ValueError, match="workers"):
+        collect(cfg, [policy], num_transitions=10, workers=0)
+
+
 def test_regeneration_is_byte_identical_and_replay_check(tmp_path):
     a = generate("hopper-random-v2", tmp_path / "a.hdf5", 3000, num_envs=4)
     b = generate("hopper-random-v2", tmp_path / "b.hdf5", 3000, num_envs=4)
     assert _sha(a) == _sha(b)
+    w = generate("hopper-random-v2", tmp_path / "w.hdf5", 3000, num_envs=4, workers=2)
+    assert _sha(a) == _sha(w)  # worker processes do not change the file
     c = generate("hopper-random-v2", tmp_path / "c.hdf5", 3000, num_envs=4, seed=1)
     assert _sha(a) != _sha(c)
     raw = data.load_task("hopper-random-v2", path=a)  # the foundation loader accepts it

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from typing import Callable, Sequence
 
 import numpy as np
@@ -119,6 +120,7 @@ def collect(
     num_transitions: int | None = None,
     budgets: Sequence[tuple[int, int]] | None = None,
     progress: Callable[[int], None] | None = None,
+    workers: int = 1,
 ) -> dict[str, np.ndarray]:
     """Collect in gymnasium's C MuJoCo.
 
@@ -128,6 +130,8 @@ def collect(
 
     ``policies`` entries are :class:`NumpyPolicy` or ``None`` (uniform random actions).
     ``progress(n)`` is called with the number of new rows kept so far (for a progress bar).
+    ``workers > 1`` collects chunks of units in that many processes (``cfg.num_envs`` envs each); each
+    unit's rows depend only on its index, so the result is identical to ``workers=1`` (tested).
     Returns flat arrays with keys :data:`KEYS` (float32, bool for terminals/timeouts).
     """
     if (num_transitions is None) == (budgets is None):
@@ -138,38 +142,47 @@ def collect(
         raise ValueError(f"collect: num_transitions must be >= 1, got {num_transitions}")
     if budgets is not None and any(b < 1 for _, b in budgets):
         raise ValueError("collect: every budget must be >= 1 step")
+    if workers < 1:
+        raise ValueError(f"collect: workers must be >= 1, got {workers}")
     for p in policies:
         if p is not None and (p.obs_dim != spec.obs_dim or p.act_dim != act_dim):
             raise ValueError(f"collect: policy has obs/act dims ({p.obs_dim}, {p.act_dim}); env {cfg.env!r} "
                              f"needs ({spec.obs_dim}, {act_dim})")
+    if workers > 1:
+        units = _collect_parallel(cfg, policies, num_transitions, budgets, progress, workers)
+    else:
+        units = _collect_serial(cfg, policies, num_transitions, budgets, progress)
+    out = {}
+    for k in KEYS:
+        dtype = bool if k in ("terminals", "timeouts") else np.float32
+        out[k] = np.concatenate([u[k] for u in units]).astype(dtype)
+    if num_transitions is not None:
+        out = {k: v[:num_transitions] for k, v in out.items()}
+    return out
 
-    num_units = None if budgets is None else len(budgets)
-    envs = [make_cpu_env(cfg.env, cfg.version) for _ in range(cfg.num_envs)]
-    next_unit = 0
-    done_units: dict[int, _Unit] = {}
-    kept = 0  # rows in the contiguous prefix of finished units
-    prefix = 0  # first unit index not yet finished-and-counted
 
-    def new_unit() -> _Unit | None:
-        nonlocal next_unit
-        if num_units is not None and next_unit >= num_units:
-            return None
-        i = next_unit
-        next_unit += 1
-        policy, budget = (0, None) if budgets is None else budgets[i]
-        return _Unit(i, policy, budget, _unit_rng(cfg, i), {k: [] for k in KEYS})
+def _make_unit(cfg: CollectConfig, budgets, index: int) -> _Unit:
+    policy, budget = (0, None) if budgets is None else budgets[index]
+    return _Unit(index, policy, budget, _unit_rng(cfg, index), {k: [] for k in KEYS})
 
+
+def _unit_arrays(u: _Unit) -> dict[str, np.ndarray]:
+    """One finished unit's rows as arrays (dtypes as collected; ``collect`` casts after concatenating)."""
+    return {k: np.asarray(v) for k, v in u.rows.items()}
+
+
+def _run_units(envs, cfg: CollectConfig, policies, act_dim: int, next_unit: Callable[[], _Unit | None],
+               enough: Callable[[], bool], finished: Callable[[_Unit], None]) -> None:
+    """Step ``envs`` together over the units ``next_unit`` hands out (None: no more) until none is
+    active or ``enough()``; ``finished(unit)`` gets each unit as it completes, in completion order."""
     active: list[tuple[int, _Unit]] = []
     obs = {}
-    for e in range(cfg.num_envs):
-        u = new_unit()
+    for e in range(len(envs)):
+        u = next_unit()
         if u is None:
             break
         active.append((e, u))
         obs[e] = _reset(envs[e], u)
-
-    def enough() -> bool:
-        return budgets is None and kept >= num_transitions
 
     while active and not enough():
         units = [u for _, u in active]
@@ -197,29 +210,122 @@ def collect(
                 obs[e] = _reset(env, u) if episode_over else o2
                 still.append((e, u))
                 continue
-            done_units[u.index] = u
-            while prefix in done_units:
-                kept += len(done_units[prefix])
-                if progress is not None:
-                    progress(len(done_units[prefix]))
-                prefix += 1
-            nu = new_unit()
+            finished(u)
+            nu = next_unit()
             if nu is not None and not enough():
                 obs[e] = _reset(env, nu)
                 still.append((e, nu))
         active = still
 
-    for env in envs:
-        env.close()
-    order = [done_units[i] for i in range(prefix)]
-    out = {}
-    for k in KEYS:
-        rows = [np.asarray(v) for u in order for v in u.rows[k]]
-        dtype = bool if k in ("terminals", "timeouts") else np.float32
-        out[k] = np.asarray(rows, dtype=dtype).reshape(len(rows), *np.shape(rows[0]))
-    if num_transitions is not None:
-        out = {k: v[:num_transitions] for k, v in out.items()}
-    return out
+
+def _collect_serial(cfg, policies, num_transitions, budgets, progress) -> list[dict[str, np.ndarray]]:
+    num_units = None if budgets is None else len(budgets)
+    counter = 0
+    done: dict[int, _Unit] = {}
+    kept, prefix = 0, 0  # rows in the contiguous prefix of finished units; first unit not yet counted
+
+    def next_unit():
+        nonlocal counter
+        if num_units is not None and counter >= num_units:
+            return None
+        counter += 1
+        return _make_unit(cfg, budgets, counter - 1)
+
+    def finished(u):
+        nonlocal kept, prefix
+        done[u.index] = u
+        while prefix in done:
+            kept += len(done[prefix])
+            if progress is not None:
+                progress(len(done[prefix]))
+            prefix += 1
+
+    envs = [make_cpu_env(cfg.env, cfg.version) for _ in range(cfg.num_envs)]
+    try:
+        _run_units(envs, cfg, policies, get_env_spec(cfg.env).act_dim, next_unit,
+                   lambda: budgets is None and kept >= num_transitions, finished)
+    finally:
+        for env in envs:
+            env.close()
+    return [_unit_arrays(done[i]) for i in range(prefix)]
+
+
+# Worker processes of ``_collect_parallel`` keep their envs and policies between chunks.
+_WORKER: dict = {}
+_BLAS_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+CHUNK_ENVS_MULTIPLE = 4  # units per parallel chunk, in multiples of cfg.num_envs
+
+
+def _worker_init(cfg: CollectConfig, policies, budgets) -> None:
+    _WORKER.update(cfg=cfg, policies=policies, budgets=budgets,
+                   envs=[make_cpu_env(cfg.env, cfg.version) for _ in range(cfg.num_envs)])
+
+
+def _worker_chunk(indices: list[int]) -> list[dict[str, np.ndarray]]:
+    """Units ``indices`` (whole episodes or budgets), collected with this worker's envs, in index order."""
+    cfg, budgets = _WORKER["cfg"], _WORKER["budgets"]
+    todo = list(indices)[::-1]
+    done: dict[int, _Unit] = {}
+    _run_units(_WORKER["envs"], cfg, _WORKER["policies"], get_env_spec(cfg.env).act_dim,
+               lambda: _make_unit(cfg, budgets, todo.pop()) if todo else None, lambda: False,
+               lambda u: done.__setitem__(u.index, u))
+    return [_unit_arrays(done[i]) for i in indices]
+
+
+def _collect_parallel(cfg, policies, num_transitions, budgets, progress, workers) -> list[dict[str, np.ndarray]]:
+    """Chunks of ``cfg.num_envs`` consecutive units, at most ``workers`` in flight, consumed in order;
+    episode mode stops submitting once the rows kept plus those expected in flight reach N."""
+    import multiprocessing
+
+    chunk = CHUNK_ENVS_MULTIPLE * cfg.num_envs  # long enough that refilled envs keep the batch full
+    total_units = None if budgets is None else len(budgets)
+    units: list[dict[str, np.ndarray]] = []
+    kept, next_index = 0, 0
+    in_flight: list = []  # (async result, number of units), in submission order
+    ctx = multiprocessing.get_context("spawn")  # the parent may hold XLA threads: never fork it
+    # One BLAS thread per worker: the policy's small matmuls gain nothing from threads, and W workers
+    # with a thread per core each oversubscribe the machine. Spawned children read these at start.
+    saved = {k: os.environ.get(k) for k in _BLAS_THREAD_VARS}
+    os.environ.update({k: "1" for k in _BLAS_THREAD_VARS})
+    try:
+        pool = ctx.Pool(workers, initializer=_worker_init, initargs=(cfg, list(policies), budgets))
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    with pool:
+        def submit_more():
+            nonlocal next_index
+            while len(in_flight) < workers:
+                if total_units is not None:
+                    if next_index >= total_units:
+                        return
+                    n = min(chunk, total_units - next_index)
+                else:
+                    rows_per_unit = kept / len(units) if units else None
+                    expected = kept + (0 if rows_per_unit is None else
+                                       rows_per_unit * sum(m for _, m in in_flight))
+                    if rows_per_unit is not None and expected >= num_transitions:
+                        return
+                    n = chunk
+                in_flight.append((pool.apply_async(_worker_chunk, (list(range(next_index, next_index + n)),)), n))
+                next_index += n
+
+        submit_more()
+        while in_flight and (total_units is not None or kept < num_transitions):
+            result, _ = in_flight.pop(0)
+            for u in result.get():
+                units.append(u)
+                kept += len(u["rewards"])
+                if progress is not None:
+                    progress(len(u["rewards"]))
+            submit_more()
+        pool.terminate()  # chunks still running past N rows are not needed
+    if total_units is None and kept < num_transitions:
+        raise RuntimeError(f"collect: {kept} rows after all chunks, expected {num_transitions}")  # cannot happen
+    return units
 
 
 def stitch(first: dict[str, np.ndarray], second: dict[str, np.ndarray], max_size: int = 2_000_000) -> dict[str, np.ndarray]:

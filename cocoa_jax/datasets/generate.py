@@ -111,8 +111,10 @@ def build_arrays(
     max_episode_steps: int = 1000,
     policy_dir=None,
     progress: Callable[[int], None] | None = None,
+    workers: int = 1,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """Collect the arrays of one dataset and its metadata (no file written)."""
+    """Collect the arrays of one dataset and its metadata (no file written). ``workers``: collection
+    processes (the arrays do not depend on it)."""
     env, kind = task.env.name, task.kind
     if kind not in DATASET_KINDS:
         raise DatasetError(f"task {task.name!r}: cocoa_jax generates only {list(DATASET_KINDS)}, not {kind!r}")
@@ -124,13 +126,13 @@ def build_arrays(
     n = DEFAULT_SIZE if size is None else int(size)
     meta: dict[str, Any] = {}
     if kind == "random":
-        arrays = collect(cfg(kind), [None], num_transitions=n, progress=progress)
+        arrays = collect(cfg(kind), [None], num_transitions=n, progress=progress, workers=workers)
         meta["policy_card"] = json.dumps({"env": env, "name": "random", "actions": "uniform in [-1, 1]",
                                           "action_log_prob": -task.env.act_dim * float(np.log(2.0))})
         shas = ["random"]
     elif kind in ("medium", "expert"):
         policy, card = policy_io.load_policy(env, kind, policy_dir)
-        arrays = collect(cfg(kind), [policy], num_transitions=n, progress=progress)
+        arrays = collect(cfg(kind), [policy], num_transitions=n, progress=progress, workers=workers)
         meta.update(algorithm="SAC", iteration=np.int32(card.training_step), policy=policy.d4rl_metadata(),
                     policy_card=card.to_json())
         shas = [policy.sha256()]
@@ -147,13 +149,13 @@ def build_arrays(
                 policies.append(p)
                 shas.append(p.sha256())
         budgets = replay_budgets(segments, int(manifest.get("iteration_steps", 1000)), size)
-        arrays = collect(cfg(kind), policies, budgets=budgets, progress=progress)
+        arrays = collect(cfg(kind), policies, budgets=budgets, progress=progress, workers=workers)
         _, medium_card = policy_io.load_policy(env, "medium", policy_dir)
         meta.update(algorithm="SAC", iteration=np.int32(medium_card.training_step),
                     policy_card=medium_card.to_json(), replay_manifest=json.dumps(manifest, sort_keys=True))
     else:  # medium-expert: D4RL stitched its medium and expert files; we rebuild both the same way
         loaded = [policy_io.load_policy(env, k, policy_dir) for k in ("medium", "expert")]  # fail before collecting
-        parts = [collect(cfg(k), [p], num_transitions=n, progress=progress)
+        parts = [collect(cfg(k), [p], num_transitions=n, progress=progress, workers=workers)
                  for k, (p, _) in zip(("medium", "expert"), loaded)]
         cards = [json.loads(c.to_json()) for _, c in loaded]
         shas = [p.sha256() for p, _ in loaded]
@@ -180,9 +182,11 @@ def generate(
     max_episode_steps: int = 1000,
     policy_dir=None,
     progress: bool | Callable[[int], None] = False,
+    workers: int = 1,
 ) -> pathlib.Path:
     """Generate ``task`` (e.g. ``"hopper-medium-v2"``) into ``path``. ``size``: rows (None: 1M; for
-    medium-replay, the buffer's own size; medium-expert: each part, capped at 2x)."""
+    medium-replay, the buffer's own size; medium-expert: each part, capped at 2x). ``workers``:
+    collection processes; the file's bytes do not depend on it."""
     task = parse_task(task) if isinstance(task, str) else task
     bar = None
     callback = progress if callable(progress) else None
@@ -195,7 +199,7 @@ def generate(
         callback = bar.update
     try:
         arrays, meta = build_arrays(task, size, seed=seed, num_envs=num_envs, max_episode_steps=max_episode_steps,
-                                    policy_dir=policy_dir, progress=callback)
+                                    policy_dir=policy_dir, progress=callback, workers=workers)
     finally:
         if bar is not None:
             bar.close()
