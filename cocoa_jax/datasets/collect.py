@@ -273,8 +273,9 @@ def _worker_chunk(indices: list[int]) -> list[dict[str, np.ndarray]]:
 
 
 def _collect_parallel(cfg, policies, num_transitions, budgets, progress, workers) -> list[dict[str, np.ndarray]]:
-    """Chunks of ``cfg.num_envs`` consecutive units, at most ``workers`` in flight, consumed in order;
-    episode mode stops submitting once the rows kept plus those expected in flight reach N."""
+    """Chunks of ``CHUNK_ENVS_MULTIPLE * cfg.num_envs`` consecutive units, at most ``workers`` in
+    flight, consumed in order; episode mode stops submitting once the rows kept plus those expected
+    from the chunks in flight reach N (so it collects at most ``workers`` chunks more than it keeps)."""
     import multiprocessing
 
     chunk = CHUNK_ENVS_MULTIPLE * cfg.num_envs  # long enough that refilled envs keep the batch full
@@ -323,8 +324,6 @@ def _collect_parallel(cfg, policies, num_transitions, budgets, progress, workers
                     progress(len(u["rewards"]))
             submit_more()
         pool.terminate()  # chunks still running past N rows are not needed
-    if total_units is None and kept < num_transitions:
-        raise RuntimeError(f"collect: {kept} rows after all chunks, expected {num_transitions}")  # cannot happen
     return units
 
 
