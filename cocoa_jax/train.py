@@ -27,7 +27,7 @@ import logging
 import math
 import pathlib
 import time
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -44,6 +44,7 @@ log = logging.getLogger(__name__)
 
 
 EVAL_BACKENDS = ("auto", "mjx", "cpu")
+CPU_EVAL_GROUP = 10  # the automatic eval_group with the CPU evaluator, and its floor with MJX
 MJX_EVAL_BATCH = 1024  # episodes per MJX evaluation call the automatic eval_group aims for
 # The automatic eval_group keeps its [G, S] actor buffer (on the device and in every checkpoint) under
 # this: CQL+COCOA's 8192-wide actor is 19 MB a seed, so 4 seeds get groups of 3, not 26.
@@ -92,9 +93,7 @@ class TrainConfig:
         data_lib.parse_task(self.task)
         for name in ("num_seeds", "epochs", "steps_per_epoch", "batch_size", "eval_episodes", "eval_every",
                      "eval_group", "last_k", "checkpoint_every"):
-            if name == "eval_group" and self.eval_group is None:
-                continue
-            if getattr(self, name) < 1:
+            if getattr(self, name) is not None and getattr(self, name) < 1:  # eval_group None: automatic
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
 
     def algo_config(self) -> algos.AlgoConfig:
@@ -115,9 +114,9 @@ class TrainConfig:
         if self.eval_group is not None:
             return self.eval_group
         if eval_backend == "cpu":
-            wanted = 10
+            wanted = CPU_EVAL_GROUP
         else:
-            wanted = max(10, math.ceil(MJX_EVAL_BATCH / (self.num_seeds * self.eval_episodes)))
+            wanted = max(CPU_EVAL_GROUP, math.ceil(MJX_EVAL_BATCH / (self.num_seeds * self.eval_episodes)))
             wanted = min(wanted, len(self.eval_epochs()))
         if actor_bytes > 0:
             wanted = min(wanted, MAX_CURVE_BUFFER_BYTES // (self.num_seeds * actor_bytes))
@@ -224,9 +223,10 @@ class CurveGroup:
         return bool(self.epochs) and (len(self.epochs) == self.size or epoch == self.last_epoch)
 
 
-def _resolve_eval_group(cfg: TrainConfig, workdir: pathlib.Path, actor_bytes: int) -> TrainConfig:
+def _resolve_eval_group(cfg: TrainConfig, workdir: pathlib.Path, actor_bytes: Callable[[], int]) -> TrainConfig:
     """Fix ``eval_group`` for this run: the value a resumed run started with (its checkpoints hold
-    groups of that size), else ``curve_group_size`` of this backend. config.json records the result."""
+    groups of that size), else ``curve_group_size`` of this backend (``actor_bytes()`` is only traced
+    then). config.json records the result."""
     if cfg.eval_group is not None:
         return cfg
     config_path = workdir / "config.json"
@@ -234,7 +234,7 @@ def _resolve_eval_group(cfg: TrainConfig, workdir: pathlib.Path, actor_bytes: in
         saved = json.loads(config_path.read_text()).get("train", {}).get("eval_group")
         if isinstance(saved, int):
             return dataclasses.replace(cfg, eval_group=saved)
-    return dataclasses.replace(cfg, eval_group=cfg.curve_group_size(_eval_backend(cfg), actor_bytes))
+    return dataclasses.replace(cfg, eval_group=cfg.curve_group_size(_eval_backend(cfg), actor_bytes()))
 
 
 # TrainConfig fields a resumed run may change: they do not touch the results.
@@ -291,7 +291,7 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     k_eval, k_cocoa = jax.random.split(jax.random.fold_in(root, 2**31 - 1))  # shared by all seeds
 
     store = CheckpointStore(workdir / "checkpoints")
-    cfg = _resolve_eval_group(cfg, workdir, _actor_bytes(cfg, obs_dim, act_dim, algo_cfg))
+    cfg = _resolve_eval_group(cfg, workdir, lambda: _actor_bytes(cfg, obs_dim, act_dim, algo_cfg))
     _check_resume_config(cfg, workdir, store)
     cocoa_state, cocoa_info = None, {}
     if cfg.cocoa:

@@ -154,12 +154,8 @@ def _profile(compiled, states, data, anchors, seed_keys, tag: str) -> dict | Non
     path = trace_stats.find_perfetto_trace(directory)
     if path is None:
         return None
-    stats = trace_stats.device_kernel_stats(path)
-    if stats is None:
-        return {"path": path}
-    return {"path": path, **stats, "kernels_per_update": stats["kernels"] / FLAGS.updates,
-            "busy_us_per_update": stats["busy_us"] / FLAGS.updates,
-            "span_us_per_update": stats["span_us"] / FLAGS.updates}
+    stats = trace_stats.device_kernel_stats(path, updates=FLAGS.updates)
+    return {"path": path} if stats is None else {"path": path, **stats}
 
 
 # --------------------------------------------------------------------------------------------------

@@ -31,15 +31,21 @@ flags.DEFINE_string("policy_dir", None, "behaviour policies to collect with (def
 flags.DEFINE_string("d4rl_dir", None, "folder of real D4RL files to summarise next to ours (optional)")
 
 
+def _collect_workers() -> int:
+    if FLAGS.workers > 1:  # datasets already run in pool workers, which may not start processes of their own
+        return 1
+    from cocoa_jax.datasets.registry import default_workers
+
+    return default_workers(FLAGS.size) if FLAGS.collect_workers is None else FLAGS.collect_workers
+
+
 def _one(task):
     from cocoa_jax.datasets import check_dataset, dataset_summary, get_dataset
-    from cocoa_jax.datasets.registry import default_workers
 
     t0 = time.time()
     path, source = get_dataset(task, FLAGS.size, FLAGS.out, progress=FLAGS.workers == 1, seed=FLAGS.seed,
                                num_envs=FLAGS.num_envs, prefer_d4rl=False, policy_dir=FLAGS.policy_dir,
-                               workers=1 if FLAGS.workers > 1 else (
-                                   default_workers(FLAGS.size) if FLAGS.collect_workers is None else FLAGS.collect_workers))
+                               workers=_collect_workers())
     row = {"task": task, "path": str(path), "source": source, "generate_s": round(time.time() - t0, 1)}
     row |= dataset_summary(path)
     if FLAGS.check:

@@ -23,13 +23,13 @@ def find_perfetto_trace(directory: str) -> str | None:
 
 def _is_device_process(name: str) -> bool:
     n = name.lower()
-    return "/device:gpu" in n or "gpu:" in n or n.startswith("/device:")
+    return n.startswith("/device:") or "gpu:" in n
 
 
-def device_kernel_stats(path: str, top: int = 12) -> dict | None:
-    """Kernels on the device's stream threads: count, busy time, span, and the longest kernels by total time.
-
-    ``None`` when the trace has no device stream (a CPU run). Times are in microseconds.
+def device_kernel_stats(path: str, updates: int = 1, top: int = 12) -> dict | None:
+    """Kernels on the device's stream threads: count, busy time, span, and the longest kernels by total
+    time; with ``updates`` (steps in the trace) also per update. ``None`` when the trace has no device
+    stream (a CPU run). Times are in microseconds.
     """
     opener = gzip.open if path.endswith(".gz") else open
     with opener(path, "rt") as f:
@@ -71,7 +71,9 @@ def device_kernel_stats(path: str, top: int = 12) -> dict | None:
     return {"kernels": len(intervals), "busy_us": busy, "span_us": span,
             "busy_fraction": busy / span if span > 0 else None,
             "mean_kernel_us": sum(e - s for s, e in intervals) / len(intervals),
-            "top_kernels_us": [[n, t] for n, t in longest]}
+            "top_kernels_us": [[n, t] for n, t in longest],
+            "kernels_per_update": len(intervals) / updates, "busy_us_per_update": busy / updates,
+            "span_us_per_update": span / updates}
 
 
 def main(argv: list[str]) -> int:
@@ -83,14 +85,14 @@ def main(argv: list[str]) -> int:
     if path is None:
         print(f"{argv[1]}: no perfetto_trace.json.gz below it (trace with create_perfetto_trace=True)")
         return 1
-    stats = device_kernel_stats(path)
+    per = int(argv[2]) if len(argv) == 3 else 1
+    stats = device_kernel_stats(path, updates=per)
     if stats is None:
         print(f"{path}: no device stream in the trace (a CPU run?)")
         return 1
-    per = int(argv[2]) if len(argv) == 3 else 1
-    print(f"{path}\n  kernels {stats['kernels']} ({stats['kernels'] / per:.1f} per update), mean "
-          f"{stats['mean_kernel_us']:.2f} us, busy {stats['busy_us'] / per:.1f} us of a {stats['span_us'] / per:.1f} us "
-          f"span per update ({100 * stats['busy_fraction']:.0f} % busy)")
+    print(f"{path}\n  kernels {stats['kernels']} ({stats['kernels_per_update']:.1f} per update), mean "
+          f"{stats['mean_kernel_us']:.2f} us, busy {stats['busy_us_per_update']:.1f} us of a "
+          f"{stats['span_us_per_update']:.1f} us span per update ({100 * stats['busy_fraction']:.0f} % busy)")
     for name, us in stats["top_kernels_us"]:
         print(f"  {us / per:9.2f} us/update  {name}")
     return 0

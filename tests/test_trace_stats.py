@@ -34,7 +34,7 @@ def test_kernel_stats_counts_stream_kernels_and_merges_overlaps(tmp_path):
         {"ph": "X", "pid": 1, "tid": 1, "name": "host", "ts": 0, "dur": 500},     # host: ignored
     ]
     path = trace_stats.find_perfetto_trace(_write(tmp_path, events))
-    s = trace_stats.device_kernel_stats(path)
+    s = trace_stats.device_kernel_stats(path, updates=2)
     assert trace_stats.main(["trace_stats", str(tmp_path), "2"]) == 0  # the CLI: per-update numbers
     assert s["kernels"] == 4
     assert s["busy_us"] == pytest.approx(35.0)
@@ -42,6 +42,7 @@ def test_kernel_stats_counts_stream_kernels_and_merges_overlaps(tmp_path):
     assert s["busy_fraction"] == pytest.approx(0.35)
     assert s["mean_kernel_us"] == pytest.approx(10.0)
     assert s["top_kernels_us"][0] == ["gemm", 20.0]
+    assert (s["kernels_per_update"], s["busy_us_per_update"], s["span_us_per_update"]) == (2.0, 17.5, 50.0)
 
 
 def test_kernel_stats_is_none_without_a_device(tmp_path):

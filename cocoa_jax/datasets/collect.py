@@ -151,7 +151,7 @@ def collect(
     if workers > 1:
         units = _collect_parallel(cfg, policies, num_transitions, budgets, progress, workers)
     else:
-        units = _collect_serial(cfg, policies, num_transitions, budgets, progress)
+        units = _collect_serial(cfg, policies, act_dim, num_transitions, budgets, progress)
     out = {}
     for k in KEYS:
         dtype = bool if k in ("terminals", "timeouts") else np.float32
@@ -218,7 +218,7 @@ def _run_units(envs, cfg: CollectConfig, policies, act_dim: int, next_unit: Call
         active = still
 
 
-def _collect_serial(cfg, policies, num_transitions, budgets, progress) -> list[dict[str, np.ndarray]]:
+def _collect_serial(cfg, policies, act_dim, num_transitions, budgets, progress) -> list[dict[str, np.ndarray]]:
     num_units = None if budgets is None else len(budgets)
     counter = 0
     done: dict[int, _Unit] = {}
@@ -242,8 +242,8 @@ def _collect_serial(cfg, policies, num_transitions, budgets, progress) -> list[d
 
     envs = [make_cpu_env(cfg.env, cfg.version) for _ in range(cfg.num_envs)]
     try:
-        _run_units(envs, cfg, policies, get_env_spec(cfg.env).act_dim, next_unit,
-                   lambda: budgets is None and kept >= num_transitions, finished)
+        _run_units(envs, cfg, policies, act_dim, next_unit, lambda: budgets is None and kept >= num_transitions,
+                   finished)
     finally:
         for env in envs:
             env.close()
@@ -257,7 +257,7 @@ CHUNK_ENVS_MULTIPLE = 4  # units per parallel chunk, in multiples of cfg.num_env
 
 
 def _worker_init(cfg: CollectConfig, policies, budgets) -> None:
-    _WORKER.update(cfg=cfg, policies=policies, budgets=budgets,
+    _WORKER.update(cfg=cfg, policies=policies, budgets=budgets, act_dim=get_env_spec(cfg.env).act_dim,
                    envs=[make_cpu_env(cfg.env, cfg.version) for _ in range(cfg.num_envs)])
 
 
@@ -266,7 +266,7 @@ def _worker_chunk(indices: list[int]) -> list[dict[str, np.ndarray]]:
     cfg, budgets = _WORKER["cfg"], _WORKER["budgets"]
     todo = list(indices)[::-1]
     done: dict[int, _Unit] = {}
-    _run_units(_WORKER["envs"], cfg, _WORKER["policies"], get_env_spec(cfg.env).act_dim,
+    _run_units(_WORKER["envs"], cfg, _WORKER["policies"], _WORKER["act_dim"],
                lambda: _make_unit(cfg, budgets, todo.pop()) if todo else None, lambda: False,
                lambda u: done.__setitem__(u.index, u))
     return [_unit_arrays(done[i]) for i in indices]
