@@ -195,6 +195,33 @@ def test_iql_update_losses_by_hand():
     assert algos.IQLConfig(cocoa=True).expectile_value == 0.6
 
 
+@pytest.mark.parametrize("advantage_v", ["updated", "pre_update"])
+def test_iql_q_target_and_advantage_use_the_right_value_params(advantage_v):
+    """Q target from V_new(s'); advantage from V_new(s) (Kit) or the V before this step (CORL), by hand."""
+    config = algos.IQLConfig(net=TINY, advantage_v=advantage_v)
+    n, obs_dim, act_dim = 6, 2, 1
+    st = jax.jit(lambda k: iql.init(k, config, obs_dim, act_dim))(jax.random.PRNGKey(0))
+    rng = np.random.default_rng(3)
+    obs, next_obs = (rng.normal(size=(n, obs_dim)).astype(np.float32) for _ in range(2))
+    act = rng.uniform(-1, 1, (n, act_dim)).astype(np.float32)
+    r = rng.normal(size=n).astype(np.float32)
+    b = Batch(jnp.asarray(obs), jnp.asarray(act), jnp.asarray(r), jnp.asarray(next_obs), jnp.zeros(n))
+    new, m = jax.jit(iql.make_update(config, act_dim))(st, b, jax.random.PRNGKey(0))
+
+    def v_np(state, x):
+        p = state.value.params["params"]
+        return _mlp_np([(_np(p["trunk"]["mlp"]["Linear_0"]["kernel"]), _np(p["trunk"]["mlp"]["Linear_0"]["bias"])),
+                        (_np(p["out"]["kernel"]), _np(p["out"]["bias"]))], x)[:, 0]
+
+    q = np.minimum(_q_np(st.critic_target, 0, obs, act), _q_np(st.critic_target, 1, obs, act))
+    np.testing.assert_allclose(float(m["target_q_mean"]), np.mean(r + 0.99 * v_np(new, next_obs)), rtol=1e-5)
+    v_adv = v_np(new if advantage_v == "updated" else st, obs)
+    w = np.minimum(np.exp(3.0 * (q - v_adv)), 100.0)
+    np.testing.assert_allclose(float(m["adv_weight_mean"]), w.mean(), rtol=1e-5)
+    other = np.minimum(np.exp(3.0 * (q - v_np(st if advantage_v == "updated" else new, obs))), 100.0)
+    assert not np.isclose(other.mean(), w.mean(), rtol=1e-5)  # the two variants are distinguishable here
+
+
 def test_bc_mse_by_hand():
     config = algos.BCConfig(net=TINY)
     st, obs, act, m = _first_update(bc, config, 6, 2, 2, seed=2, reward=0.0)

@@ -63,6 +63,37 @@ def test_bilinear_block_equals_hand_written_einsum():
     assert not np.allclose(np.asarray(p["f"]["Linear_0"]["kernel"]), np.asarray(p["g"]["Linear_0"]["kernel"]))
 
 
+
+class _TwoMLPBlock(N.nn.Module):
+    """The block as two separately run MLPs (the straightforward form the stacked block replaces)."""
+
+    hidden: tuple
+    d: int
+
+    @N.nn.compact
+    def __call__(self, u, v):
+        t = self.hidden[-1]
+        f = N.MLP(self.hidden, t * self.d, True, name="f")(u).reshape(*u.shape[:-1], t, self.d)
+        g = N.MLP(self.hidden, t * self.d, True, name="g")(v).reshape(*v.shape[:-1], t, self.d)
+        return (f * g).sum(-1)
+
+
+def test_stacked_bilinear_block_has_the_two_mlp_parameters_and_outputs():
+    # f and g run as one vmapped MLP; parameters (names, shapes, initial values: checkpoints and shipped
+    # models stay valid) and outputs must be those of two separate MLPs, also with two batch axes.
+    hidden, d = (7, 5), 3
+    u = jax.random.normal(jax.random.PRNGKey(1), (2, 4, 6))
+    v = jax.random.normal(jax.random.PRNGKey(2), (2, 4, 6))
+    stacked, plain = N.BilinearBlock(hidden, d), _TwoMLPBlock(hidden, d)
+    p_s, p_p = jinit(stacked, u, v), jinit(plain, u, v)
+    assert jax.tree.structure(p_s) == jax.tree.structure(p_p)
+    for a, b in zip(jax.tree.leaves(p_s), jax.tree.leaves(p_p)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_allclose(np.asarray(japply(stacked, p_s, u, v)), np.asarray(japply(plain, p_p, u, v)),
+                               rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="one shape"):
+        jinit(stacked, u, v[..., :5])
+
 def test_cocoa_critic_feeds_action_to_both_branches_and_delta_to_f():
     cfg = N.NetConfig(cocoa=True, hidden_dims=(8,), tr_hidden_dims=(6, 5), embedding_dim=2)
     crit = N.make_critic(cfg)

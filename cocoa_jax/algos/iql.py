@@ -153,8 +153,15 @@ def make_update(config: IQLConfig, act_dim: int, anchor_fn: AnchorFn | None = No
         value_ts, (v_old, m_value) = sgd_step(state.value, tx_value, value_loss)
 
         # --- Q: target from the updated V at s' ---
-        y = jax.lax.stop_gradient(r + config.gamma * (1.0 - d) * value.apply(value_ts.params, next_obs,
-                                                                              anchor=next_anc))
+        if config.advantage_v == "updated":
+            # V_new at s' (Q target) and at s (advantage) in one pass over 2B rows: half the kernels.
+            both = value.apply(value_ts.params, jnp.concatenate([next_obs, obs]),
+                               anchor=None if anc is None else jnp.concatenate([next_anc, anc]))
+            v_next, v_adv = both[: obs.shape[0]], both[obs.shape[0]:]
+        else:
+            v_next = value.apply(value_ts.params, next_obs, anchor=next_anc)
+            v_adv = v_old
+        y = jax.lax.stop_gradient(r + config.gamma * (1.0 - d) * v_next)
 
         def q_loss(p):
             q = critic.apply(p, obs, act, anc)  # [C, B]
@@ -168,7 +175,6 @@ def make_update(config: IQLConfig, act_dim: int, anchor_fn: AnchorFn | None = No
         critic_ts, m_critic = sgd_step(state.critic, tx_critic, q_loss)
 
         # --- actor: advantage-weighted log-likelihood of the dataset action ---
-        v_adv = v_old if config.advantage_v == "pre_update" else value.apply(value_ts.params, obs, anchor=anc)
         w = advantage_weights(q_target - v_adv, config.temperature, config.exp_adv_max)
 
         def actor_loss(p):
