@@ -31,6 +31,7 @@ Build them with :func:`make_actor`, :func:`make_critic`, :func:`make_value`, fro
 an algorithm's at once with ``make_networks(algo, act_dim, cocoa)``. "Alone" vs "+COCOA" is that one flag.
 
 Parameters of a ``CriticEnsemble`` carry a leading member axis (``params['params']['critics']``).
+The bilinear block's f and g are stacked the same way: ``...['bilinear']['fg']``, member 0 = f, 1 = g.
 """
 
 from __future__ import annotations
@@ -136,58 +137,17 @@ class MLP(nn.Module):
         return x
 
 
-class _LinearParams(nn.Module):
-    """Creates exactly the parameters a ``Linear`` at this path would (same names, shapes, init keys)."""
-
-    features: int
-    init_scheme: str = "torch"
-
-    @nn.compact
-    def __call__(self, fan_in: int) -> dict:
-        k_init, b_init = _inits(self.init_scheme, fan_in)
-        kernel = self.param("kernel", k_init, (fan_in, self.features))  # kernel first: same rng counter order
-        return {"kernel": kernel, "bias": self.param("bias", b_init, (self.features,))}
-
-
-class _LayerNormParams(nn.Module):
-    """The parameters of ``nn.LayerNorm`` over a last axis of ``features``."""
-
-    @nn.compact
-    def __call__(self, features: int) -> dict:
-        return {"scale": self.param("scale", nn.initializers.ones, (features,)),
-                "bias": self.param("bias", nn.initializers.zeros, (features,))}
-
-
-class _MLPParams(nn.Module):
-    """The parameter tree of ``MLP(hidden_dims, output_dim, layernorm, init_scheme)`` without running it."""
-
-    hidden_dims: Sequence[int]
-    output_dim: int
-    layernorm: bool = True
-    init_scheme: str = "torch"
-
-    @nn.compact
-    def __call__(self, in_dim: int) -> dict:
-        params, fan_in = {}, in_dim
-        for i, h in enumerate((*self.hidden_dims, self.output_dim)):
-            params[f"Linear_{i}"] = _LinearParams(h, self.init_scheme, name=f"Linear_{i}")(fan_in)
-            if self.layernorm:
-                params[f"LayerNorm_{i}"] = _LayerNormParams(name=f"LayerNorm_{i}")(h)
-            fan_in = h
-        return params
-
-
 class BilinearBlock(nn.Module):
     """z_t = Σ_k f(u)_{t,k} · g(v)_{t,k}: two MLPs in -> tr_hidden_dims -> T·d, T = tr_hidden_dims[-1].
 
     LayerNorm after every hidden ReLU and over the whole T·d output of f and g (reference §8, flag
     ``asp_layernorm`` default True). Output index = t·d + k (row-major reshape to [T, d]). No bias, no scale.
 
-    u and v have the same width (obs[+action] for both), so f and g run as one MLP vmapped over a stacked
-    axis of 2: every layer is one batched matmul and one LayerNorm instead of two each, which halves the
-    kernels this block launches (the per-update kernel count bounds IQL+COCOA, BENCHMARKS.md). The
-    parameters stay two trees ``f`` and ``g`` with the names, shapes and initial values that two separate
-    ``MLP`` modules would have.
+    u and v have the same width (obs[+action] for both), so f and g are one MLP vmapped over a stacked
+    axis of 2 (``params['fg']``, member 0 = f, 1 = g, independently initialised): every layer is one
+    batched matmul and one LayerNorm instead of two each, which cuts the kernels this block launches (the
+    per-update kernel count bounds IQL+COCOA, BENCHMARKS.md). Storing the parameters stacked, rather than
+    stacking two trees in every call, keeps the stack and its gradient's split out of the update.
     """
 
     tr_hidden_dims: Sequence[int]
@@ -202,12 +162,9 @@ class BilinearBlock(nn.Module):
             raise ValueError(f"BilinearBlock needs f and g inputs of one shape, got {u.shape} and {v.shape}")
         t = self.tr_hidden_dims[-1]
         d = self.embedding_dim
-        spec = (self.tr_hidden_dims, t * d, self.layernorm, self.init_scheme)
-        p_f = _MLPParams(*spec, name="f")(u.shape[-1])
-        p_g = _MLPParams(*spec, name="g")(v.shape[-1])
-        stacked = jax.tree.map(lambda a, b: jnp.stack([a, b]), p_f, p_g)
-        mlp = MLP(*spec, dtype=self.dtype, parent=None)  # unbound: applied to each stacked member below
-        fg = jax.vmap(lambda p, x: mlp.apply({"params": p}, x))(stacked, jnp.stack([u, v]))
+        fg = nn.vmap(MLP, variable_axes={"params": 0}, split_rngs={"params": True}, in_axes=0, out_axes=0,
+                     axis_size=2)(self.tr_hidden_dims, t * d, self.layernorm, self.init_scheme, self.dtype,
+                                  name="fg")(jnp.stack([u, v]))
         f = fg[0].reshape(*u.shape[:-1], t, d)
         g = fg[1].reshape(*v.shape[:-1], t, d)
         # Multiply-and-reduce, accumulated in float32 (a d-wide contraction is no matmul worth the name;

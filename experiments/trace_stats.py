@@ -13,6 +13,7 @@ import glob
 import gzip
 import json
 import os
+import re
 
 
 def find_perfetto_trace(directory: str) -> str | None:
@@ -26,10 +27,19 @@ def _is_device_process(name: str) -> bool:
     return n.startswith("/device:") or "gpu:" in n
 
 
+def kernel_kind(name: str) -> str:
+    """A kernel's name without XLA's instance suffix: ``gemm_fusion_dot_93`` -> ``gemm_fusion_dot``.
+
+    Counting kernels per kind shows which kind of op an update launches most (matmuls, reductions,
+    copies), which the per-name totals of ``top_kernels_us`` spread over many instances.
+    """
+    return re.sub(r"(_\d+)+$", "", name)
+
+
 def device_kernel_stats(path: str, updates: int = 1, top: int = 12) -> dict | None:
-    """Kernels on the device's stream threads: count, busy time, span, and the longest kernels by total
-    time; with ``updates`` (steps in the trace) also per update. ``None`` when the trace has no device
-    stream (a CPU run). Times are in microseconds.
+    """Kernels on the device's stream threads: count, busy time, span, the longest kernels by total
+    time and the kernel kinds by count (``kernel_kind``); with ``updates`` (steps in the trace) also per
+    update. ``None`` when the trace has no device stream (a CPU run). Times are in microseconds.
     """
     opener = gzip.open if path.endswith(".gz") else open
     with opener(path, "rt") as f:
@@ -48,12 +58,16 @@ def device_kernel_stats(path: str, updates: int = 1, top: int = 12) -> dict | No
     # derived views of the same time and would double count.
     stream = {key for key, name in threads.items() if key[0] in device_pids and name.lower().startswith("stream")}
     intervals, by_name = [], collections.defaultdict(float)
+    kinds = collections.defaultdict(lambda: [0, 0.0])  # kind -> [count, total us]
     for e in events:
         if e.get("ph") != "X" or (e.get("pid"), e.get("tid")) not in stream:
             continue
         start, dur = float(e["ts"]), float(e.get("dur", 0.0))
         intervals.append((start, start + dur))
         by_name[e.get("name", "?")] += dur
+        kind = kinds[kernel_kind(e.get("name", "?"))]
+        kind[0] += 1
+        kind[1] += dur
     if not intervals:
         return None
     intervals.sort()
@@ -72,6 +86,9 @@ def device_kernel_stats(path: str, updates: int = 1, top: int = 12) -> dict | No
             "busy_fraction": busy / span if span > 0 else None,
             "mean_kernel_us": sum(e - s for s, e in intervals) / len(intervals),
             "top_kernels_us": [[n, t] for n, t in longest],
+            # [kind, kernels per update, us per update], most frequent first
+            "kinds_per_update": [[k, c / updates, t / updates]
+                                 for k, (c, t) in sorted(kinds.items(), key=lambda kv: (-kv[1][0], kv[0]))[:top]],
             "kernels_per_update": len(intervals) / updates, "busy_us_per_update": busy / updates,
             "span_us_per_update": span / updates}
 
@@ -93,8 +110,12 @@ def main(argv: list[str]) -> int:
     print(f"{path}\n  kernels {stats['kernels']} ({stats['kernels_per_update']:.1f} per update), mean "
           f"{stats['mean_kernel_us']:.2f} us, busy {stats['busy_us_per_update']:.1f} us of a "
           f"{stats['span_us_per_update']:.1f} us span per update ({100 * stats['busy_fraction']:.0f} % busy)")
+    print("  longest kernels:")
     for name, us in stats["top_kernels_us"]:
         print(f"  {us / per:9.2f} us/update  {name}")
+    print("  most frequent kinds:")
+    for kind, count, us in stats["kinds_per_update"]:
+        print(f"  {count:7.1f} per update {us:9.2f} us/update  {kind}")
     return 0
 
 

@@ -53,14 +53,19 @@ def test_bilinear_block_equals_hand_written_einsum():
     # non-trivial LN affine so its placement matters
     params = jax.tree.map(lambda x: x + 0.1 * jax.random.normal(jax.random.PRNGKey(3), x.shape), params)
     z = np.asarray(japply(blk, params, u, v))
-    p = params["params"]
-    f = _np_mlp(p["f"], np.asarray(u), hidden, T * d, True).reshape(4, T, d)  # index t·d + k
-    g = _np_mlp(p["g"], np.asarray(v), hidden, T * d, True).reshape(4, T, d)
+    p_f, p_g = _members(params["params"]["fg"])
+    f = _np_mlp(p_f, np.asarray(u), hidden, T * d, True).reshape(4, T, d)  # index t·d + k
+    g = _np_mlp(p_g, np.asarray(v), hidden, T * d, True).reshape(4, T, d)
     ref = np.einsum("btd,btd->bt", f, g)
     assert z.shape == (4, T)
     np.testing.assert_allclose(z, ref, rtol=1e-5, atol=1e-5)
     # f and g are separate networks
-    assert not np.allclose(np.asarray(p["f"]["Linear_0"]["kernel"]), np.asarray(p["g"]["Linear_0"]["kernel"]))
+    assert not np.allclose(np.asarray(p_f["Linear_0"]["kernel"]), np.asarray(p_g["Linear_0"]["kernel"]))
+
+
+def _members(fg):
+    """f's and g's parameter trees from the block's stacked ``fg`` tree (member axis 0)."""
+    return jax.tree.map(lambda x: x[0], fg), jax.tree.map(lambda x: x[1], fg)
 
 
 
@@ -78,21 +83,27 @@ class _TwoMLPBlock(N.nn.Module):
         return (f * g).sum(-1)
 
 
-def test_stacked_bilinear_block_has_the_two_mlp_parameters_and_outputs():
-    # f and g run as one vmapped MLP; parameters (names, shapes, initial values: checkpoints and shipped
-    # models stay valid) and outputs must be those of two separate MLPs, also with two batch axes.
+def test_stacked_bilinear_block_equals_two_mlps_with_independent_torch_init():
+    # f and g are one MLP vmapped over a member axis of 2; each member must be a full MLP of its own
+    # (torch-style init drawn independently, fan_in from the input width) and the block must compute
+    # exactly what two separate MLPs with those parameters compute, also with two batch axes.
     hidden, d = (7, 5), 3
     u = jax.random.normal(jax.random.PRNGKey(1), (2, 4, 6))
     v = jax.random.normal(jax.random.PRNGKey(2), (2, 4, 6))
-    stacked, plain = N.BilinearBlock(hidden, d), _TwoMLPBlock(hidden, d)
-    p_s, p_p = jinit(stacked, u, v), jinit(plain, u, v)
-    assert jax.tree.structure(p_s) == jax.tree.structure(p_p)
-    for a, b in zip(jax.tree.leaves(p_s), jax.tree.leaves(p_p)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    np.testing.assert_allclose(np.asarray(japply(stacked, p_s, u, v)), np.asarray(japply(plain, p_p, u, v)),
-                               rtol=1e-6, atol=1e-6)
+    stacked = N.BilinearBlock(hidden, d)
+    params = jinit(stacked, u, v)
+    p_f, p_g = _members(params["params"]["fg"])
+    two = _TwoMLPBlock(hidden, d)
+    assert jax.tree.structure(jinit(two, u, v)["params"]["f"]) == jax.tree.structure(p_f)
+    np.testing.assert_allclose(np.asarray(japply(stacked, params, u, v)),
+                               np.asarray(japply(two, {"params": {"f": p_f, "g": p_g}}, u, v)), rtol=1e-6, atol=1e-6)
+    for i, fan_in in enumerate((6, 7, 5)):
+        k_f, k_g = (np.asarray(p[f"Linear_{i}"]["kernel"]) for p in (p_f, p_g))
+        assert np.abs(k_f).max() <= 1 / math.sqrt(fan_in) + 1e-7 and np.abs(k_g).max() <= 1 / math.sqrt(fan_in) + 1e-7
+        assert not np.allclose(k_f, k_g)
     with pytest.raises(ValueError, match="one shape"):
         jinit(stacked, u, v[..., :5])
+
 
 def test_cocoa_critic_feeds_action_to_both_branches_and_delta_to_f():
     cfg = N.NetConfig(cocoa=True, hidden_dims=(8,), tr_hidden_dims=(6, 5), embedding_dim=2)
@@ -102,9 +113,8 @@ def test_cocoa_critic_feeds_action_to_both_branches_and_delta_to_f():
     anc = jax.random.normal(jax.random.PRNGKey(3), (3, 4))
     params = jinit(crit, obs, act, anc)
     bil = params["params"]["trunk"]["bilinear"]
-    assert bil["f"]["Linear_0"]["kernel"].shape == (4 + 2, 6)
-    assert bil["g"]["Linear_0"]["kernel"].shape == (4 + 2, 6)
-    assert bil["f"]["Linear_2"]["kernel"].shape == (5, 5 * 2)
+    assert bil["fg"]["Linear_0"]["kernel"].shape == (2, 4 + 2, 6)  # [f | g, in, out]
+    assert bil["fg"]["Linear_2"]["kernel"].shape == (2, 5, 5 * 2)
     q = japply(crit, params, obs, act, anc)
     assert q.shape == (3,)
     # reproduce by hand: bilinear(concat(obs-anc, a), concat(anc, a)) -> MLP -> head
@@ -160,10 +170,10 @@ def test_cql_cocoa_critic_sizes():
     crit = N.make_critic(cfg)
     obs, act = jnp.zeros((1, 11)), jnp.zeros((1, 3))
     p = jax.eval_shape(crit.init, KEY, obs, act, obs)["params"]
-    f = p["trunk"]["bilinear"]["f"]
-    assert f["Linear_0"]["kernel"].shape == (14, 256)
-    assert f["Linear_3"]["kernel"].shape == (256, 8192)
-    assert f["LayerNorm_3"]["scale"].shape == (8192,)
+    fg = p["trunk"]["bilinear"]["fg"]  # f and g stacked on axis 0
+    assert fg["Linear_0"]["kernel"].shape == (2, 14, 256)
+    assert fg["Linear_3"]["kernel"].shape == (2, 256, 8192)
+    assert fg["LayerNorm_3"]["scale"].shape == (2, 8192)
     assert p["trunk"]["mlp"]["Linear_0"]["kernel"].shape == (256, 256)
     assert len(p["trunk"]["mlp"]) == 3 and p["out"]["kernel"].shape == (256, 1)
 

@@ -29,20 +29,25 @@ def test_kernel_stats_counts_stream_kernels_and_merges_overlaps(tmp_path):
         {"ph": "X", "pid": 2, "tid": 7, "name": "gemm", "ts": 0, "dur": 10},
         {"ph": "X", "pid": 2, "tid": 8, "name": "copy", "ts": 5, "dur": 10},   # overlaps gemm: busy 0-15
         {"ph": "X", "pid": 2, "tid": 7, "name": "gemm", "ts": 40, "dur": 10},  # busy 40-50
-        {"ph": "X", "pid": 2, "tid": 7, "name": "fusion", "ts": 90, "dur": 10},  # busy 90-100
+        {"ph": "X", "pid": 2, "tid": 7, "name": "loop_add_fusion_3", "ts": 90, "dur": 4},  # busy 90-100
+        {"ph": "X", "pid": 2, "tid": 7, "name": "loop_add_fusion_12", "ts": 94, "dur": 6},
         {"ph": "X", "pid": 2, "tid": 9, "name": "gemm-op", "ts": 0, "dur": 100},  # derived line: ignored
         {"ph": "X", "pid": 1, "tid": 1, "name": "host", "ts": 0, "dur": 500},     # host: ignored
     ]
     path = trace_stats.find_perfetto_trace(_write(tmp_path, events))
     s = trace_stats.device_kernel_stats(path, updates=2)
     assert trace_stats.main(["trace_stats", str(tmp_path), "2"]) == 0  # the CLI: per-update numbers
-    assert s["kernels"] == 4
+    assert s["kernels"] == 5
     assert s["busy_us"] == pytest.approx(35.0)
     assert s["span_us"] == pytest.approx(100.0)
     assert s["busy_fraction"] == pytest.approx(0.35)
-    assert s["mean_kernel_us"] == pytest.approx(10.0)
+    assert s["mean_kernel_us"] == pytest.approx(8.0)
     assert s["top_kernels_us"][0] == ["gemm", 20.0]
-    assert (s["kernels_per_update"], s["busy_us_per_update"], s["span_us_per_update"]) == (2.0, 17.5, 50.0)
+    assert (s["kernels_per_update"], s["busy_us_per_update"], s["span_us_per_update"]) == (2.5, 17.5, 50.0)
+    # instances of one kind pooled (XLA's numeric suffix dropped), most frequent first, ties by name
+    assert s["kinds_per_update"] == [["gemm", 1.0, 10.0], ["loop_add_fusion", 1.0, 5.0], ["copy", 0.5, 5.0]]
+    assert trace_stats.kernel_kind("gemm_fusion_dot_93") == "gemm_fusion_dot"
+    assert trace_stats.kernel_kind("memcpy32_post") == "memcpy32_post"
 
 
 def test_kernel_stats_is_none_without_a_device(tmp_path):
