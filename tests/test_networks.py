@@ -13,11 +13,12 @@ KEY = jax.random.PRNGKey(0)
 
 
 def jinit(module, *args, **kw):
-    return module.init(KEY, *args, **kw)
+    # jitted: eager init dispatches every op (and nn.vmap's) one at a time, several times slower on CPU
+    return jax.jit(module.init)(KEY, *args, **kw)
 
 
 def japply(module, params, *args, **kw):
-    return module.apply(params, *args, **kw)
+    return jax.jit(module.apply)(params, *args, **kw)
 
 
 def _np_mlp(p, x, hidden, out, ln, eps=N.LN_EPS):
