@@ -57,19 +57,22 @@ def device_kernel_stats(path: str, updates: int = 1, top: int = 12) -> dict | No
     # Stream threads hold the kernels; other device lines ("XLA Ops", "XLA Modules", "Steps") are
     # derived views of the same time and would double count.
     stream = {key for key, name in threads.items() if key[0] in device_pids and name.lower().startswith("stream")}
-    intervals, by_name = [], collections.defaultdict(float)
-    kinds = collections.defaultdict(lambda: [0, 0.0])  # kind -> [count, total us]
+    intervals, by_name = [], collections.defaultdict(lambda: [0, 0.0])  # name -> [count, total us]
     for e in events:
         if e.get("ph") != "X" or (e.get("pid"), e.get("tid")) not in stream:
             continue
         start, dur = float(e["ts"]), float(e.get("dur", 0.0))
         intervals.append((start, start + dur))
-        by_name[e.get("name", "?")] += dur
-        kind = kinds[kernel_kind(e.get("name", "?"))]
-        kind[0] += 1
-        kind[1] += dur
+        entry = by_name[e.get("name", "?")]
+        entry[0] += 1
+        entry[1] += dur
     if not intervals:
         return None
+    kinds = collections.defaultdict(lambda: [0, 0.0])  # kind -> [count, total us], pooled over names
+    for name, (count, us) in by_name.items():
+        kind = kinds[kernel_kind(name)]
+        kind[0] += count
+        kind[1] += us
     intervals.sort()
     busy, (cur_s, cur_e) = 0.0, intervals[0]
     for s, e in intervals[1:]:
@@ -81,7 +84,7 @@ def device_kernel_stats(path: str, updates: int = 1, top: int = 12) -> dict | No
     busy += cur_e - cur_s
     # the span ends at the latest end, which need not be the last-starting kernel's
     span = max(e for _, e in intervals) - intervals[0][0]
-    longest = sorted(by_name.items(), key=lambda kv: -kv[1])[:top]
+    longest = sorted(((n, us) for n, (_, us) in by_name.items()), key=lambda kv: -kv[1])[:top]
     return {"kernels": len(intervals), "busy_us": busy, "span_us": span,
             "busy_fraction": busy / span if span > 0 else None,
             "mean_kernel_us": sum(e - s for s, e in intervals) / len(intervals),

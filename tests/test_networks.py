@@ -45,6 +45,11 @@ def _np_mlp(p, x, hidden, out, ln, eps=N.LN_EPS):
     return x
 
 
+def _members(fg):
+    """f's and g's parameter trees from the block's stacked ``fg`` tree (member axis 0)."""
+    return jax.tree.map(lambda x: x[0], fg), jax.tree.map(lambda x: x[1], fg)
+
+
 def test_bilinear_block_equals_hand_written_einsum():
     T, d, hidden = 5, 3, (7, 5)
     blk = N.BilinearBlock(hidden, d, layernorm=True)
@@ -62,12 +67,6 @@ def test_bilinear_block_equals_hand_written_einsum():
     np.testing.assert_allclose(z, ref, rtol=1e-5, atol=1e-5)
     # f and g are separate networks
     assert not np.allclose(np.asarray(p_f["Linear_0"]["kernel"]), np.asarray(p_g["Linear_0"]["kernel"]))
-
-
-def _members(fg):
-    """f's and g's parameter trees from the block's stacked ``fg`` tree (member axis 0)."""
-    return jax.tree.map(lambda x: x[0], fg), jax.tree.map(lambda x: x[1], fg)
-
 
 
 class _TwoMLPBlock(N.nn.Module):
@@ -233,8 +232,8 @@ def test_gaussian_actor_and_value_and_ensemble():
     v = N.make_value(cfg)
     assert japply(v, jinit(v, obs, anchor=anc), obs, anchor=anc).shape == (5,)
     ens = N.make_critic(cfg, num_critics=2)
-    pe = jax.jit(ens.init)(KEY, obs, act, anc)  # jit: eager nn.vmap dispatch is slow
-    q = jax.jit(ens.apply)(pe, obs, act, anc)
+    pe = jinit(ens, obs, act, anc)
+    q = japply(ens, pe, obs, act, anc)
     assert q.shape == (2, 5)
     assert not np.allclose(q[0], q[1])  # members initialised independently
     # CQL-style repeated actions broadcast over the state batch
