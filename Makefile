@@ -30,12 +30,16 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m experiments.demo
 
+# One pytest worker per core, each test file on one worker (its module fixtures compile once): the
+# suite is mostly single-threaded XLA compiles, so 2 workers on the 2-core CI machine take ~0.65x the time.
+PYTEST := $(PY) -m pytest -q -n auto --dist loadfile
+
 test: $(STAMP)
-	$(PY) -m pytest -q tests
+	$(PYTEST) tests
 
 # Everything, including tests marked slow.
 test-all: $(STAMP)
-	$(PY) -m pytest -q -m '' tests
+	$(PYTEST) -m '' tests
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -169,6 +169,26 @@ def _init_fn(algo: algos.Algorithm):
     return jax.jit(jax.vmap(algo.init))
 
 
+def scan_mean_metrics(step: Callable, state, xs, unroll: int = 1):
+    """``lax.scan`` of ``step(state, x) -> (state, metrics)`` over ``xs``; returns the metrics' mean.
+
+    The mean is kept as a running float32 sum in the carry. Stacking the per-step metrics instead
+    writes each of them into a ``[steps]`` buffer on every update, which is one dynamic-update-slice
+    kernel per metric on the GPU (10 of IQL's ~100 kernels per update).
+    """
+    n = jax.tree.leaves(xs)[0].shape[0]
+    _, m_shapes = jax.eval_shape(step, state, jax.tree.map(lambda x: x[0], xs))
+    zeros = jax.tree.map(lambda m: jnp.zeros(m.shape, jnp.float32), m_shapes)
+
+    def body(carry, x):
+        st, acc = carry
+        st, m = step(st, x)
+        return (st, jax.tree.map(lambda a, v: a + v.astype(jnp.float32), acc, m)), None
+
+    (state, acc), _ = jax.lax.scan(body, (state, zeros), xs, unroll=unroll)
+    return state, jax.tree.map(lambda a: a / n, acc)
+
+
 @functools.lru_cache(maxsize=16)
 def make_epoch_fn(algo: algos.Algorithm, steps: int, batch_size: int, with_anchors: bool):
     """``epoch(states[S], data, anchors[S] | None, keys[S]) -> (states, mean metrics[S])``, jitted."""
@@ -186,8 +206,7 @@ def make_epoch_fn(algo: algos.Algorithm, steps: int, batch_size: int, with_ancho
                                         b.terminals, anc, nxt)
             return algo.update(st, b, k_up)
 
-        state, metrics = jax.lax.scan(body, state, jax.random.split(key, steps))
-        return state, jax.tree.map(jnp.mean, metrics)
+        return scan_mean_metrics(body, state, jax.random.split(key, steps))
 
     anchors_axis = 0 if with_anchors else None
     return jax.jit(jax.vmap(one_seed, in_axes=(0, None, anchors_axis, 0)), donate_argnums=0)

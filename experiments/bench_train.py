@@ -33,6 +33,7 @@ from cocoa_jax.cocoa.anchors import CocoaState, precompute_dataset_anchors
 from cocoa_jax.data.buffer import Batch
 from cocoa_jax.dynamics import forward_config, init_model
 from cocoa_jax.networks import NetConfig
+from cocoa_jax.train import scan_mean_metrics
 
 DIMS = {"hopper": (11, 3), "halfcheetah": (17, 6), "walker2d": (17, 6)}
 
@@ -119,8 +120,8 @@ def _make_step(alg, batch_size: int, precomputed: bool):
 def _make_run(step, updates: int):
     def run(states, data, anchors, keys):  # keys [S]
         per_step = jax.vmap(lambda k: jax.random.split(k, updates), out_axes=1)(keys)  # [U, S]
-        states, m = jax.lax.scan(lambda s, ks: step(s, data, anchors, ks), states, per_step, unroll=FLAGS.unroll)
-        return states, jax.tree.map(lambda x: x[-1], m)  # last step's metrics only
+        # The trainer's loop: metrics averaged over the updates in the carry, not stacked per update.
+        return scan_mean_metrics(lambda s, ks: step(s, data, anchors, ks), states, per_step, unroll=FLAGS.unroll)
 
     return jax.jit(run, donate_argnums=0)
 
@@ -229,8 +230,9 @@ def bench_one(name: str, variant: str, num_seeds: int) -> dict:
         "peak_bytes_in_use_so_far": _peak_bytes(),
         "metrics_finite": finite,
         "trace": trace,
-        # last update's metrics, seed-mean: compare precisions on the same data, keys and update count
-        "final_metrics": {k: float(np.mean(np.asarray(v))) for k, v in m.items()},
+        # metrics averaged over the timed updates and the seeds: compare precisions on the same data,
+        # keys and update count (rows before 2026-12-13's eighth session hold "final_metrics", the last update's)
+        "mean_metrics": {k: float(np.mean(np.asarray(v))) for k, v in m.items()},
     }
     return row
 

@@ -3,13 +3,14 @@
 import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from cocoa_jax import algos, data
 from cocoa_jax.networks import NetConfig
 from cocoa_jax.run_io import CheckpointStore
-from cocoa_jax.train import TrainConfig, train
+from cocoa_jax.train import TrainConfig, scan_mean_metrics, train
 
 TINY_IQL = (("net", NetConfig(hidden_dims=(16, 16), init="orthogonal")),)
 TINY_BC = (("net", NetConfig(hidden_dims=(16, 16))),)
@@ -54,7 +55,7 @@ def _final_states(cfg, workdir, act_dim=3, obs_dim=11):
     template = jax.eval_shape(jax.vmap(algo.init), jax.random.split(jax.random.key(0), cfg.num_seeds))
     last_k = cfg.last_k
     def stack(n):
-        return jax.eval_shape(lambda s: jax.tree.map(lambda x: jax.numpy.zeros((n,) + x.shape, x.dtype),
+        return jax.eval_shape(lambda s: jax.tree.map(lambda x: jnp.zeros((n,) + x.shape, x.dtype),
                                                      algo.policy_params(s).actor), template)
     tree, meta = CheckpointStore(workdir / "checkpoints").restore_latest(
         {"states": template, "snapshots": stack(last_k), "curve": stack(cfg.curve_group_size("cpu"))})
@@ -179,3 +180,24 @@ def test_bad_config_and_mismatched_dataset(hopper_file, tmp_path):
     # A hopper file given for a walker2d task: the loader names the key and the expected width.
     with pytest.raises(data.DatasetError, match=r"'observations' has shape \(600, 11\), expected \(N, 17\)"):
         train(_cfg(hopper_file, task="walker2d-medium-v2"), tmp_path / "bad", progress=False)
+
+
+def test_scan_mean_metrics_equals_the_mean_of_the_stacked_metrics():
+    # A toy step with a known trajectory: x <- 0.5 x + k; metrics x (float) and the step parity (int).
+    def step(x, k):
+        x = 0.5 * x + k
+        return x, {"x": x, "odd": (k.astype(jnp.int32) % 2), "pair": jnp.stack([x, -x])}
+
+    ks = jnp.arange(1.0, 8.0)
+    state, mean = jax.jit(lambda x0, k: scan_mean_metrics(step, x0, k))(3.0, ks)
+    ref_state, stacked = jax.lax.scan(step, 3.0, ks)
+    xs, x = [], 3.0
+    for k in range(1, 8):
+        x = 0.5 * x + k
+        xs.append(x)
+    np.testing.assert_allclose(state, ref_state)
+    np.testing.assert_allclose(state, xs[-1])
+    np.testing.assert_allclose(mean["x"], np.mean(xs), rtol=1e-6)
+    np.testing.assert_allclose(mean["odd"], 4 / 7, rtol=1e-6)  # ints are averaged as floats
+    np.testing.assert_allclose(mean["pair"], [np.mean(xs), -np.mean(xs)], rtol=1e-6)
+    assert mean["pair"].shape == (2,) and mean["odd"].dtype == np.float32
