@@ -71,18 +71,46 @@ def check_policy(env, policy_apply: PolicyApply, params_one: Any, deterministic:
         )
 
 
+def per_policy_keys(key: jax.Array, lead: tuple[int, ...]) -> bool:
+    """Whether ``key`` is one PRNG key (False) or one key per policy with shape ``lead`` (True).
+
+    Raw ``uint32`` keys carry a trailing key-data axis, typed keys do not."""
+    shape = key.shape if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key.shape[:-1]
+    if shape == ():
+        return False
+    if tuple(shape) != tuple(lead):
+        raise ValueError(f"evaluate: key must be one PRNG key or one per policy with shape {tuple(lead)}, "
+                         f"got keys of shape {tuple(shape)}")
+    return True
+
+
+def episode_key_fns(key: jax.Array, n: int, num_episodes: int):
+    """``(reset_keys [N, E], action_keys(t) -> [N, E])`` for N policies.
+
+    One key: every episode's keys are split from it (episode j of policy i depends on N). Keys ``[N]``:
+    policy i's episodes depend only on key i, so a policy's evaluation does not change with what else
+    is evaluated in the same call (the trainer keys each (epoch, seed) snapshot this way)."""
+    if key.shape == () or (not jnp.issubdtype(key.dtype, jax.dtypes.prng_key) and key.ndim == 1):
+        k_reset, k_act = jax.random.split(key)
+        return (jax.random.split(k_reset, (n, num_episodes)),
+                lambda t: jax.random.split(jax.random.fold_in(k_act, t), (n, num_episodes)))
+    both = jax.vmap(jax.random.split)(key)  # [N, 2(, key data)]
+    k_reset, k_act = both[:, 0], both[:, 1]
+    return (jax.vmap(lambda k: jax.random.split(k, num_episodes))(k_reset),
+            lambda t: jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, t), num_episodes))(k_act))
+
+
 def _rollout_flat(env, policy_apply: PolicyApply, params: Any, key: jax.Array, num_episodes: int,
                   max_steps: int, deterministic: bool):
-    """params: ``[N, ...]``; returns returns/lengths/invalid ``[N, E]``."""
+    """params: ``[N, ...]``, key one key or ``[N]``; returns returns/lengths/invalid ``[N, E]``."""
     n = jax.tree.leaves(params)[0].shape[0]
-    k_reset, k_act = jax.random.split(key)
-    reset_keys = jax.random.split(k_reset, (n, num_episodes))
+    reset_keys, action_keys = episode_key_fns(key, n, num_episodes)
     state = jax.vmap(jax.vmap(env.reset))(reset_keys)
 
     def act(obs, t):
         if deterministic:
             return jax.vmap(lambda p, o: jax.vmap(lambda oo: policy_apply(p, oo, None))(o))(params, obs)
-        keys = jax.random.split(jax.random.fold_in(k_act, t), (n, num_episodes))
+        keys = action_keys(t)
         return jax.vmap(lambda p, o, k: jax.vmap(lambda oo, kk: policy_apply(p, oo, kk))(o, k))(params, obs, keys)
 
     def cond(carry):
@@ -120,7 +148,8 @@ def evaluate(env, policy_apply: PolicyApply, params: Any, key: jax.Array, num_ep
       env: a ``cocoa_jax.envs.Env`` (or anything with the same ``reset``/``step``/sizes/name).
       policy_apply: ``(params, obs, key | None) -> action`` for one seed and one observation.
       params: pytree whose leaves share ``batch_ndim`` leading axes: ``[S]`` or ``[P, S]``.
-      key: one PRNG key; every episode gets its own reset (and action) keys from it.
+      key: one PRNG key, from which every episode gets its own reset (and action) keys; or one key per
+        policy, shape ``[*lead]``, so that each policy's episodes depend only on its own key.
       num_episodes: episodes E per seed (per snapshot and seed).
       max_steps: step bound (default ``env.max_episode_steps``; the env also truncates there).
       deterministic: pass ``key=None`` to the policy (mean action) instead of a fresh key per step.
@@ -136,6 +165,8 @@ def evaluate(env, policy_apply: PolicyApply, params: Any, key: jax.Array, num_ep
         raise ValueError(f"evaluate: max_steps must be a positive int, got {max_steps!r}")
     flat, lead = _flatten_lead(params, batch_ndim)
     check_policy(env, policy_apply, jax.tree.map(lambda x: x[0], flat), deterministic)
+    if per_policy_keys(key, lead):
+        key = jnp.reshape(key, (math.prod(lead),) + key.shape[len(lead):])
     ret, length, invalid = _rollout_jit(env, policy_apply, flat, key, num_episodes=num_episodes,
                                         max_steps=max_steps, deterministic=deterministic)
     if check_finite and not isinstance(invalid, jax.core.Tracer) and bool(jnp.any(invalid)):
@@ -151,8 +182,10 @@ def evaluate(env, policy_apply: PolicyApply, params: Any, key: jax.Array, num_ep
 def reset_keys(key: jax.Array, lead: tuple[int, ...], num_episodes: int) -> jax.Array:
     """The reset keys ``evaluate`` uses for each episode: ``[*lead, E]`` (for cross-checks)."""
     n = math.prod(lead)
-    k_reset, _ = jax.random.split(key)
-    return jnp.reshape(jax.random.split(k_reset, (n, num_episodes)), lead + (num_episodes,))
+    if per_policy_keys(key, lead):
+        key = jnp.reshape(key, (n,) + key.shape[len(lead):])
+    keys, _ = episode_key_fns(key, n, num_episodes)
+    return jnp.reshape(keys, lead + (num_episodes,) + keys.shape[2:])
 
 
 # --- a reference policy for benchmarks and tests ---

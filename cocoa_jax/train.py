@@ -35,6 +35,7 @@ import numpy as np
 
 from cocoa_jax import algos, data as data_lib
 from cocoa_jax.cocoa.anchors import precompute_dataset_anchors
+from cocoa_jax.cocoa.anchor_seeker import SeekerConfig
 from cocoa_jax.cocoa.pipeline import CocoaPipelineConfig, fit_cocoa
 from cocoa_jax.sharding import seed_sharding
 from cocoa_jax.run_io import (CheckpointStore, RunLogger, atomic_write_json, config_diff, jsonable,
@@ -159,9 +160,18 @@ def prepare_transitions(cfg: TrainConfig, raw: data_lib.RawDataset) -> tuple[dat
 
 
 @functools.lru_cache(maxsize=16)
-def _algorithm(name: str, obs_dim: int, act_dim: int, config: algos.AlgoConfig) -> algos.Algorithm:
-    """One Algorithm (and so one set of compiled programs) per configuration and process."""
-    return algos.make_algorithm(name, obs_dim, act_dim, config=config)
+def _algorithm(name: str, obs_dim: int, act_dim: int, config: algos.AlgoConfig,
+               seeker: SeekerConfig | None = None) -> algos.Algorithm:
+    """One Algorithm (and so one set of compiled programs) per configuration and process.
+
+    ``seeker``: for +COCOA, the anchor seeker the pipeline trains (its network must match the fitted
+    parameters); None: the default seeker network."""
+    anchor_fn = None if seeker is None else _anchor_fn(config, act_dim, seeker)
+    return algos.make_algorithm(name, obs_dim, act_dim, config=config, anchor_fn=anchor_fn)
+
+
+def _anchor_fn(config: algos.AlgoConfig, act_dim: int, seeker: SeekerConfig):
+    return algos.default_anchor_fn(config, act_dim, seeker=seeker.network(act_dim))
 
 
 @functools.lru_cache(maxsize=16)
@@ -210,6 +220,18 @@ def make_epoch_fn(algo: algos.Algorithm, steps: int, batch_size: int, with_ancho
 
     anchors_axis = 0 if with_anchors else None
     return jax.jit(jax.vmap(one_seed, in_axes=(0, None, anchors_axis, 0)), donate_argnums=0)
+
+
+def _eval_keys(k_eval: jax.Array, epochs: list[int], n: int, global_seeds: jax.Array) -> jax.Array:
+    """``[n, S]`` evaluation keys: slot j holds the snapshot of ``epochs[j]`` (spare slots: epoch 0).
+
+    A snapshot's episodes depend only on (run seed, epoch, global seed index): not on the group size, the
+    slot, or the other seeds in the run, so a seed rerun alone scores exactly as it did beside others."""
+    ep = jnp.asarray(list(epochs) + [0] * (n - len(epochs)), jnp.int32)
+    def one(e, g):
+        return jax.random.fold_in(jax.random.fold_in(k_eval, e), g)
+
+    return jax.vmap(lambda e: jax.vmap(lambda g: one(e, g))(global_seeds))(ep)
 
 
 def _epoch_keys(seed_keys: jax.Array, epoch: int) -> jax.Array:
@@ -307,7 +329,11 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     seed_roots = jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.arange(cfg.num_seeds) + cfg.first_seed)
     init_keys = jax.vmap(lambda k: jax.random.fold_in(k, 0))(seed_roots)
     seed_keys = placement.seeds(jax.vmap(lambda k: jax.random.fold_in(k, 1))(seed_roots))
-    k_eval, k_cocoa = jax.random.split(jax.random.fold_in(root, 2**31 - 1))  # shared by all seeds
+    # Evaluation: snapshot (epoch e, seed g) gets key fold_in(fold_in(k_eval, e), g) (_eval_keys); the COCOA
+    # models of seed g come from fold_in(seed_root_g, 2). Neither depends on the seeds run beside it.
+    k_eval = jax.random.fold_in(root, 2**31 - 1)
+    global_seeds = jnp.arange(cfg.num_seeds) + cfg.first_seed
+    cocoa_keys = jax.vmap(lambda k: jax.random.fold_in(k, 2))(seed_roots)
 
     store = CheckpointStore(workdir / "checkpoints")
     cfg = _resolve_eval_group(cfg, workdir, lambda: _actor_bytes(cfg, obs_dim, act_dim, algo_cfg))
@@ -315,15 +341,15 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     cocoa_state, cocoa_info = None, {}
     if cfg.cocoa:
         t0 = time.perf_counter()
-        cocoa_state, cocoa_info = _cocoa_models(cfg, raw, k_cocoa, store, progress)
+        cocoa_state, cocoa_info = _cocoa_models(cfg, raw, cocoa_keys, store, progress)
         cocoa_state = placement.seeds(cocoa_state)
         timings["cocoa_fit_s"] = time.perf_counter() - t0
 
-    algo = _algorithm(cfg.algo, obs_dim, act_dim, algo_cfg)
+    algo = _algorithm(cfg.algo, obs_dim, act_dim, algo_cfg, cfg.cocoa_pipeline.seeker if cfg.cocoa else None)
     states = placement.seeds(_init_fn(algo)(init_keys, cocoa_state))
     anchors = None
     if cfg.cocoa and cfg.precompute_anchors:
-        anchor_fn = algos.default_anchor_fn(algo_cfg, act_dim)
+        anchor_fn = _anchor_fn(algo_cfg, act_dim, cfg.cocoa_pipeline.seeker)
         anchors = jax.jit(jax.vmap(lambda s: precompute_dataset_anchors(
             anchor_fn, s, device_data.observations, device_data.next_observations)))(cocoa_state)
     epoch_fn = make_epoch_fn(algo, cfg.steps_per_epoch, cfg.batch_size, anchors is not None)
@@ -363,7 +389,7 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
         # grows with episodes, so only the pending slots.
         n = group.size if eval_backend == "mjx" else len(group.epochs)
         stacked = _stacked_policy(jax.tree.map(lambda b: b[:n], group.buffer), algo.policy_params(states))
-        returns, scores = run_eval(stacked, jax.random.fold_in(k_eval, group.epochs[0]), 2)  # [n, S, E]
+        returns, scores = run_eval(stacked, _eval_keys(k_eval, group.epochs, n, global_seeds), 2)  # [n, S, E]
         timings["eval_s"] += time.perf_counter() - t0
         slot = {e: j for j, e in enumerate(group.epochs)}
         for row in held:
@@ -424,7 +450,8 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     # The paper's metric: the last k epochs' policies, evaluated together in one call.
     t0 = time.perf_counter()
     stacked = _stacked_policy(snapshots, algo.policy_params(states))
-    _, last_scores = run_eval(stacked, jax.random.fold_in(k_eval, cfg.epochs + 1), 2)  # [K, S, E]
+    window = list(range(cfg.epochs - last_k + 1, cfg.epochs + 1))
+    _, last_scores = run_eval(stacked, _eval_keys(k_eval, window, last_k, global_seeds), 2)  # [K, S, E]
     timings["eval_s"] += time.perf_counter() - t0
     per_seed = last_scores.mean(axis=(0, 2))
     # CORL's "best": each seed's maximum over every evaluation (curve and last k), then the seed mean.

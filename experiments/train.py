@@ -26,6 +26,8 @@ flags.DEFINE_integer("dataset_size", None, "Transitions of a generated dataset (
 flags.DEFINE_string("workdir", None, "Run directory (checkpoints, logs, plot). Required.")
 flags.DEFINE_integer("num_seeds", 4, "Seeds trained side by side (vmapped).")
 flags.DEFINE_integer("seed", 0, "Root seed; seed i of the run is derived from it.")
+flags.DEFINE_integer("first_seed", 0, "Index of the run's first seed: --num_seeds=1 --first_seed=i reruns seed i "
+                     "of a multi-seed run alone, with the same results (COCOA models and evaluation included).")
 flags.DEFINE_integer("epochs", None, "Epochs (default: 200 for BC, 1000 otherwise, as the Kit).")
 flags.DEFINE_integer("steps_per_epoch", 1000, "Updates per epoch.")
 flags.DEFINE_integer("batch_size", 256, "Batch size per seed.")
@@ -69,6 +71,7 @@ def build_config():
     epochs = FLAGS.epochs if FLAGS.epochs is not None else (200 if FLAGS.algo == "bc" else 1000)
     return TrainConfig(
         algo=FLAGS.algo, task=FLAGS.task, cocoa=FLAGS.cocoa, num_seeds=FLAGS.num_seeds, seed=FLAGS.seed,
+        first_seed=FLAGS.first_seed,
         epochs=epochs, steps_per_epoch=FLAGS.steps_per_epoch, batch_size=FLAGS.batch_size,
         eval_episodes=FLAGS.eval_episodes, eval_every=FLAGS.eval_every, eval_group=FLAGS.eval_group, last_k=FLAGS.last_k,
         checkpoint_every=FLAGS.checkpoint_every, eval_backend=FLAGS.eval_backend,

@@ -161,3 +161,36 @@ def test_evaluate_cpu_matches_a_hand_rolled_gymnasium_loop():
     workers = evaluate_cpu("hopper", _const_policy, params, key, 2, max_steps=40, num_workers=2)
     np.testing.assert_array_equal(workers["returns"], inproc["returns"])
     np.testing.assert_array_equal(workers["lengths"], inproc["lengths"])
+
+
+def test_per_policy_keys_make_each_policy_independent_of_its_batch():
+    """Keys of the params' lead shape: a policy's episodes depend only on its own key (the trainer's
+    (epoch, seed) keys), in MJX's evaluate and in the CPU evaluator, for resets and sampled actions."""
+    from cocoa_jax.envs.cpu import evaluate_cpu
+
+    env = WalkEnv(goal=1e9)
+    speeds = jnp.arange(6.0).reshape(2, 3, 1) / 10
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(7), i))(jnp.arange(6)).reshape(2, 3)
+    both = evaluation.evaluate(env, noisy_policy, {"a": speeds}, keys, 4, max_steps=6, batch_ndim=2,
+                               deterministic=False)
+    alone = evaluation.evaluate(env, noisy_policy, {"a": speeds[1, 2][None]}, keys[1, 2][None], 4, max_steps=6,
+                                deterministic=False)
+    np.testing.assert_array_equal(both.returns[1, 2], alone.returns[0])
+    assert len(np.unique(np.asarray(both.returns))) == 24  # still a fresh key per (policy, episode)
+    raw = jax.random.key_data(keys)  # raw uint32 keys work the same way
+    np.testing.assert_array_equal(
+        evaluation.evaluate(env, noisy_policy, {"a": speeds}, raw, 4, max_steps=6, batch_ndim=2,
+                            deterministic=False).returns, both.returns)
+    r_all, r_one = evaluation.reset_keys(keys, (2, 3), 4), evaluation.reset_keys(keys[1, 2][None], (1,), 4)
+    np.testing.assert_array_equal(jax.random.key_data(r_all[1, 2]), jax.random.key_data(r_one[0]))
+    with pytest.raises(ValueError, match=r"one per policy with shape \(2, 3\), got keys of shape \(3,\)"):
+        evaluation.evaluate(env, noisy_policy, {"a": speeds}, keys[0], 1, max_steps=2, batch_ndim=2)
+
+    # CPU evaluator: the reset seeds (initial-state noise) and action keys follow the policy's key
+    params = {"a": jnp.array([[[0.3, -0.2, 0.5], [-0.4, 0.1, 0.0]], [[0.1, 0.1, 0.1], [0.0, 0.2, -0.3]]])}
+    ck = keys[:, :2]
+    c_both = evaluate_cpu("hopper", _const_policy, params, ck, 2, max_steps=25, batch_ndim=2, num_workers=0)
+    c_one = evaluate_cpu("hopper", _const_policy, jax.tree.map(lambda x: x[1, 0][None], params), ck[1, 0][None], 2,
+                         max_steps=25, num_workers=0)
+    np.testing.assert_array_equal(c_both["returns"][1, 0], c_one["returns"][0])
+    assert len(np.unique(c_both["returns"])) == 8

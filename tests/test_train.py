@@ -1,6 +1,7 @@
 """The vmapped trainer: kill/resume equals an uninterrupted run; vmapped seeds equal seeds run alone."""
 
 import json
+import types
 
 import jax
 import jax.numpy as jnp
@@ -10,7 +11,7 @@ import pytest
 from cocoa_jax import algos, data
 from cocoa_jax.networks import NetConfig
 from cocoa_jax.run_io import CheckpointStore
-from cocoa_jax.train import TrainConfig, scan_mean_metrics, train
+from cocoa_jax.train import TrainConfig, _cocoa_template, scan_mean_metrics, train
 
 TINY_IQL = (("net", NetConfig(hidden_dims=(16, 16), init="orthogonal")),)
 TINY_BC = (("net", NetConfig(hidden_dims=(16, 16))),)
@@ -201,3 +202,34 @@ def test_scan_mean_metrics_equals_the_mean_of_the_stacked_metrics():
     np.testing.assert_allclose(mean["odd"], 4 / 7, rtol=1e-6)  # ints are averaged as floats
     np.testing.assert_allclose(mean["pair"], [np.mean(xs), -np.mean(xs)], rtol=1e-6)
     assert mean["pair"].shape == (2,) and mean["odd"].dtype == np.float32
+
+
+def test_cocoa_run_seed_alone_equals_the_vmapped_run(hopper_file, tmp_path):
+    # +COCOA end to end through train(): seed 1 rerun alone (num_seeds=1, first_seed=1) fits the same frozen
+    # models, trains to the same state and scores the same evaluation episodes as beside seed 0.
+    from cocoa_jax.cocoa.anchor_seeker import SeekerConfig
+    from cocoa_jax.cocoa.pipeline import CocoaPipelineConfig
+
+    pipeline = CocoaPipelineConfig(dynamics_hidden=(8, 8), dynamics_members=3, dynamics_elites=2,
+                                   dynamics_max_epochs=2, seeker=SeekerConfig(hidden_dims=(8,), max_epochs=2))
+    net = NetConfig(cocoa=True, hidden_dims=(8,), tr_hidden_dims=(8,), embedding_dim=2)
+    kw = dict(algo="bc", cocoa=True, epochs=2, eval_every=1, last_k=1, algo_overrides=(("net", net),),
+              cocoa_pipeline=pipeline)
+    both = train(_cfg(hopper_file, **kw), tmp_path / "both", progress=False)
+    alone = train(_cfg(hopper_file, num_seeds=1, first_seed=1, **kw), tmp_path / "alone", progress=False)
+    models = {}
+    for name, n in (("both", 2), ("alone", 1)):
+        record = json.loads((tmp_path / name / "config.json").read_text())
+        assert record["cocoa"]["seeker"]["epochs"], record["cocoa"]  # the models were fitted in this run
+        shapes = types.SimpleNamespace(observations=np.zeros((1, 11)), actions=np.zeros((1, 3)))
+        template = _cocoa_template(_cfg(hopper_file, num_seeds=n, **kw), shapes)
+        models[name] = CheckpointStore(tmp_path / name / "checkpoints").restore_named("cocoa_models", template)[0]
+    jax.tree.map(lambda x, y: np.testing.assert_allclose(x[1], y[0], rtol=1e-5, atol=1e-6),
+                 models["both"], models["alone"])
+    np.testing.assert_allclose(alone["last_k_score_per_seed"][0], both["last_k_score_per_seed"][1], rtol=1e-5)
+    rows_both, rows_alone = _rows(tmp_path / "both"), _rows(tmp_path / "alone")
+    assert rows_both[0]["score"][1] == pytest.approx(rows_alone[0]["score"][0], rel=1e-5)
+    for r_both, r_alone in zip(rows_both, rows_alone):
+        for k, v in r_both["metrics"].items():
+            np.testing.assert_allclose(v[1], r_alone["metrics"][k][0], rtol=2e-5, atol=1e-6)
+    assert both["last_k_score_per_seed"][0] != both["last_k_score_per_seed"][1]  # the seeds do differ

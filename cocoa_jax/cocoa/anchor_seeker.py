@@ -170,7 +170,7 @@ def train_anchor_seeker(
     """Train π̃; returns ``(params, info)``.
 
     ``num_seeds=None``: one seed, ``data`` is ``[M, ·]``. ``num_seeds=S``: ``key`` is split into S seed keys
-    and the result has a leading ``[S]`` axis; ``data`` must then be ``[S, M, ·]`` (one reverse data set per
+    (or is already ``[S]`` keys, one per seed) and the result has a leading ``[S]`` axis; ``data`` must then be ``[S, M, ·]`` (one reverse data set per
     seed) unless ``shared_data=True`` (``[M, ·]`` for all seeds).
     ``info``: ``epoch_loss`` (``[S, E]`` or ``[E]``, summed minibatch losses, NaN after a seed stopped),
     ``num_epochs`` (epochs actually trained per seed).
@@ -189,7 +189,13 @@ def train_anchor_seeker(
     data_axis = None if (single or shared_data) else 0
     init_v, epoch_v = _compiled_trainer(cfg, obs_dim, act_dim, data_axis)
 
-    seed_keys = jax.random.split(key, s) if not single else key[None]
+    batch_ndim = 1 if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else 2  # typed keys have no data axis
+    if not single and key.ndim == batch_ndim:
+        if key.shape[0] != s:
+            raise ValueError(f"train_anchor_seeker: {key.shape[0]} seed keys for num_seeds={s}")
+        seed_keys = key
+    else:
+        seed_keys = jax.random.split(key, s) if not single else key[None]
     state = init_v(seed_keys)
     es = early_stop_init(s)
     losses = np.full((s, cfg.max_epochs), np.nan)

@@ -67,14 +67,24 @@ def fit_cocoa(
     Args:
       data: transitions with ``observations, actions, next_observations, rewards`` (the
         ``stored_next`` convention: dynamics need true next states on terminal rows).
-      key: one key; stage keys are split from it, then per-seed keys inside each stage.
+      key: one key (stage keys are split from it, then per-seed keys inside each stage), or ``[S]`` keys,
+        one per seed: seed i's stage keys then come from key i alone, so its models do not depend on S
+        (the trainer passes keys derived from each seed's global index).
 
     Returns:
       ``(CocoaState with a leading [S] axis, info)``; info has per-stage timings and the dynamics'
       holdout MSE and epochs per seed.
     """
     obs_dim, act_dim = data["observations"].shape[1], data["actions"].shape[1]
-    k_fwd, k_rev, k_roll, k_seek = jax.random.split(key, 4)
+    typed = jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
+    if key.ndim == (1 if typed else 2):  # [S] seed keys: stage keys per seed
+        if key.shape[0] != num_seeds:
+            raise ValueError(f"fit_cocoa: {key.shape[0]} seed keys for num_seeds={num_seeds}")
+        k_fwd, k_rev, k_roll, k_seek = (jax.vmap(lambda k, i=i: jax.random.fold_in(k, i))(key) for i in range(4))
+        roll_keys = k_roll
+    else:
+        k_fwd, k_rev, k_roll, k_seek = jax.random.split(key, 4)
+        roll_keys = jax.random.split(k_roll, num_seeds)
     info: dict[str, Any] = {}
 
     t0 = time.perf_counter()
@@ -92,7 +102,7 @@ def fit_cocoa(
     next_obs = jnp.asarray(data["next_observations"], jnp.float32)
     actions = jnp.asarray(data["actions"], jnp.float32)
     gen = jax.jit(jax.vmap(lambda m, k: generate_reverse_data(m, next_obs, actions, k, cfg.reverse)))
-    reverse_data = gen(reverse, jax.random.split(k_roll, num_seeds))
+    reverse_data = gen(reverse, roll_keys)
     jax.block_until_ready(reverse_data)
     info["reverse_rollouts"] = {"transitions_per_seed": int(reverse_data.obs.shape[1]),
                                 "seconds": time.perf_counter() - t0}

@@ -305,7 +305,8 @@ def train_ensemble(
       data: (inputs, targets), (obs, act, targets), or a dict with observations/actions/next_observations
         [/rewards]; a dict is turned into forward or reverse pairs according to ``config.with_reward``.
       key: PRNG key. With ``num_seeds=S``, seed i uses ``jax.random.split(key, S)[i]`` and its result equals
-        ``train_ensemble(config, data, jax.random.split(key, S)[i])``.
+        ``train_ensemble(config, data, jax.random.split(key, S)[i])``; or ``[S]`` keys, one per seed, used
+        as they are (so a seed's ensemble need not depend on S).
       progress: show a tqdm bar over epochs.
       progress_fn: called on the host after every epoch with (epoch, metrics as numpy, leading [S] if seeded).
       scan_unroll: ``lax.scan`` unroll of the minibatch loop (speed only).
@@ -329,7 +330,15 @@ def train_ensemble(
     seeded = num_seeds is not None
     if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):  # typed key -> raw key data, one compiled program for both
         key = jax.random.key_data(key)
-    keys = jax.random.split(key, num_seeds) if seeded else key
+    if seeded and key.ndim == 2:  # raw key data [S, 2]: one key per seed
+        if key.shape[0] != num_seeds:
+            raise ValueError(f"train_ensemble: {key.shape[0]} seed keys for num_seeds={num_seeds}")
+        keys = key
+    elif key.ndim != 1:
+        raise ValueError(f"train_ensemble: key must be one PRNG key{' or [num_seeds] keys' if seeded else ''}, "
+                         f"got key data of shape {key.shape}")
+    else:
+        keys = jax.random.split(key, num_seeds) if seeded else key
     key_aval = jax.ShapeDtypeStruct(keys.shape, keys.dtype)
 
     t0 = time.perf_counter()

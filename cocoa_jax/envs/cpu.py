@@ -115,13 +115,17 @@ class _InProcess:
         return self._reply
 
 
-@functools.partial(jax.jit, static_argnames=("policy_apply", "deterministic"))
-def _batched_act(policy_apply, deterministic, flat, obs, key, t):
-    """obs [N, E, obs_dim] -> actions [N, E, act_dim]; module-level so repeated evaluations reuse it."""
+@functools.partial(jax.jit, static_argnames=("policy_apply", "deterministic", "per_policy"))
+def _batched_act(policy_apply, deterministic, flat, obs, key, t, per_policy=False):
+    """obs [N, E, obs_dim] -> actions [N, E, act_dim]; module-level so repeated evaluations reuse it.
+    ``per_policy``: ``key`` is ``[N]``, one per policy (as in ``evaluation.evaluate``)."""
     n, e = obs.shape[:2]
     if deterministic:
         return jax.vmap(lambda p, o: jax.vmap(lambda oo: policy_apply(p, oo, None))(o))(flat, obs)
-    keys = jax.random.split(jax.random.fold_in(key, t), (n, e))
+    if per_policy:
+        keys = jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, t), e))(key)
+    else:
+        keys = jax.random.split(jax.random.fold_in(key, t), (n, e))
     return jax.vmap(lambda p, o, k: jax.vmap(lambda oo, kk: policy_apply(p, oo, kk))(o, k))(flat, obs, keys)
 
 
@@ -129,12 +133,13 @@ def evaluate_cpu(name: str, policy_apply, params, key: jax.Array, num_episodes: 
                  max_steps: int = 1000, *, version: str | None = None, batch_ndim: int = 1,
                  deterministic: bool = True, num_workers: int | None = None,
                  terminate_when_unhealthy: bool = True) -> dict:
-    """Same contract as ``evaluation.evaluate`` on gymnasium's C envs; returns numpy arrays
+    """Same contract as ``evaluation.evaluate`` (one key, or one per policy) on gymnasium's C envs;
+    returns numpy arrays
     ``returns``, ``lengths``, ``scores`` of shape ``[*lead, E]``.
 
     ``num_workers``: worker processes; default all cores, or none (0: step every env in this
     process) for at most 16 episodes."""
-    from cocoa_jax.evaluation import _flatten_lead  # shared params handling
+    from cocoa_jax.evaluation import _flatten_lead, per_policy_keys  # shared params and key handling
 
     name, version = parse_env_name(name, version)
     flat, lead = _flatten_lead(params, batch_ndim)
@@ -143,11 +148,16 @@ def evaluate_cpu(name: str, policy_apply, params, key: jax.Array, num_episodes: 
     if num_workers is None:
         num_workers = 0 if total <= 16 else (os.cpu_count() or 1)
     num_workers = min(num_workers, total)
-    seeds = np.asarray(jax.random.randint(key, (total,), 0, 2**31 - 1))
+    per_policy = per_policy_keys(key, lead)
+    if per_policy:  # policy i's episodes depend only on its own key
+        key = jnp.reshape(key, (n,) + key.shape[len(lead):])
+        seeds = np.asarray(jax.vmap(lambda k: jax.random.randint(k, (e,), 0, 2**31 - 1))(key)).reshape(total)
+    else:
+        seeds = np.asarray(jax.random.randint(key, (total,), 0, 2**31 - 1))
     chunks = np.array_split(np.arange(total), max(num_workers, 1))
 
     def act(obs, t):
-        return _batched_act(policy_apply, deterministic, flat, obs, key, t)
+        return _batched_act(policy_apply, deterministic, flat, obs, key, t, per_policy)
 
     pipes, procs = [], []
     if num_workers == 0:
