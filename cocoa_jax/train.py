@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import json
 import logging
 import math
@@ -85,6 +86,9 @@ class TrainConfig:
     algo_overrides: tuple[tuple[str, Any], ...] = ()  # algorithm config fields, e.g. (("expectile", 0.8),)
     compute_dtype: str = "float32"  # network trunks: "float32" (reference) | "bfloat16" (mixed precision)
     cocoa_pipeline: CocoaPipelineConfig = CocoaPipelineConfig()
+    # +COCOA: a run directory whose fitted COCOA models to reuse instead of fitting them again (they
+    # depend only on the data, the pipeline config, --seed and the seed index, not on the algorithm).
+    cocoa_models_from: str | None = None
 
     def __post_init__(self):
         if self.eval_backend not in EVAL_BACKENDS:
@@ -279,7 +283,7 @@ def _resolve_eval_group(cfg: TrainConfig, workdir: pathlib.Path, actor_bytes: Ca
 
 
 # TrainConfig fields a resumed run may change: they do not touch the results.
-RESUME_FREE_FIELDS = ("checkpoint_every", "shard_seeds")
+RESUME_FREE_FIELDS = ("checkpoint_every", "shard_seeds", "cocoa_models_from")  # models: saved at the start
 
 
 def _check_resume_config(cfg: TrainConfig, workdir: pathlib.Path, store: CheckpointStore) -> None:
@@ -484,9 +488,61 @@ def _cocoa_models(cfg: TrainConfig, raw, key, store: CheckpointStore, progress: 
     cached = store.restore_named("cocoa_models", _cocoa_template(cfg, stored))
     if cached is not None:
         return cached
-    cocoa_state, info = fit_cocoa(arrays, key, cfg.num_seeds, cfg.cocoa_pipeline, progress=progress)
+    fingerprint = _data_fingerprint(arrays)
+    if cfg.cocoa_models_from is not None:
+        cocoa_state, info = _reuse_cocoa_models(cfg, stored, fingerprint)
+    else:
+        cocoa_state, info = fit_cocoa(arrays, key, cfg.num_seeds, cfg.cocoa_pipeline, progress=progress)
+        info = {**info, "data_sha256": fingerprint, "global_seeds": list(range(cfg.first_seed,
+                                                                               cfg.first_seed + cfg.num_seeds))}
     store.save_named("cocoa_models", cocoa_state, info)
     return cocoa_state, info
+
+
+def _data_fingerprint(arrays: dict[str, np.ndarray]) -> str:
+    """sha256 of the arrays the COCOA models are fitted on (keys sorted; dtype, shape and bytes)."""
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _reuse_cocoa_models(cfg: TrainConfig, stored: data_lib.Transitions, fingerprint: str):
+    """The models another run fitted, for this run's seeds, after checking they are the ones it would fit."""
+    src = pathlib.Path(cfg.cocoa_models_from).expanduser()
+    where = f"cocoa_models_from={str(src)!r}"
+    config_path = src / "config.json"
+    if not config_path.exists():
+        raise ValueError(f"{where}: no {config_path}; expected the directory of a +COCOA training run")
+    src_train = json.loads(config_path.read_text()).get("train", {})
+    meta_only = CheckpointStore(src / "checkpoints")
+    if not src_train.get("cocoa") or not (meta_only.directory / "cocoa_models").exists():
+        raise ValueError(f"{where}: that run has no fitted COCOA models (was it a +COCOA run past its start?)")
+    diff = config_diff({k: src_train.get(k) for k in ("seed", "cocoa_pipeline")},
+                       {k: jsonable(getattr(cfg, k)) for k in ("seed", "cocoa_pipeline")})
+    if diff:
+        raise ValueError(f"{where}: its models were fitted with another {diff}; they would not be this run's")
+    src_seeds = list(range(src_train["first_seed"], src_train["first_seed"] + src_train["num_seeds"]))
+    wanted = list(range(cfg.first_seed, cfg.first_seed + cfg.num_seeds))
+    missing = sorted(set(wanted) - set(src_seeds))
+    if missing:
+        raise ValueError(f"{where}: holds the models of seeds {src_seeds}, not of {missing}")
+    template = _cocoa_template(dataclasses.replace(cfg, num_seeds=len(src_seeds)), stored)
+    try:
+        tree, info = meta_only.restore_named("cocoa_models", template)
+    except (ValueError, KeyError) as e:  # other observation/action widths: other data
+        raise ValueError(f"{where}: its models do not fit this run's data ({type(e).__name__}: {e})") from None
+    if "data_sha256" not in info:
+        raise ValueError(f"{where}: its models carry no data fingerprint (fitted by an older version); refit them")
+    if info["data_sha256"] != fingerprint:
+        raise ValueError(f"{where}: its models were fitted on other data (sha256 {info['data_sha256'][:12]}… "
+                         f"against this run's {fingerprint[:12]}…); pass the same --dataset/--task")
+    idx = np.asarray([src_seeds.index(g) for g in wanted])
+    tree = jax.tree.map(lambda x: x[idx], tree)
+    log.info("COCOA models of seeds %s reused from %s", wanted, src)
+    return tree, {**info, "global_seeds": wanted, "reused_from": str(src)}
 
 
 def _cocoa_template(cfg: TrainConfig, t: data_lib.Transitions):

@@ -41,6 +41,8 @@ flags.DEFINE_enum("eval_backend", "auto", ["auto", "mjx", "cpu"], "Evaluation si
 flags.DEFINE_integer("solver_iterations", None, "MJX solver iterations for evaluation (default: the XML's).")
 flags.DEFINE_integer("ls_iterations", None, "MJX line-search iterations for evaluation.")
 flags.DEFINE_bool("precompute_anchors", True, "+COCOA: compute anchors of all dataset states once.")
+flags.DEFINE_string("cocoa_models_from", None, "+COCOA: reuse the COCOA models another run (its --workdir) fitted "
+                    "on the same data with the same --seed, instead of fitting them again; any algorithm.")
 flags.DEFINE_integer("anchor_horizon", None, "+COCOA anchor-seeking horizon h (default: the paper's).")
 flags.DEFINE_float("expectile", None, "IQL expectile tau (default 0.7, 0.6 with COCOA).")
 flags.DEFINE_float("temperature", None, "IQL beta / CQL temperature.")
@@ -79,6 +81,7 @@ def build_config():
         precompute_anchors=FLAGS.precompute_anchors, dataset=FLAGS.dataset, dataset_size=FLAGS.dataset_size,
         algo_overrides=tuple(sorted(overrides.items())), compute_dtype=FLAGS.compute_dtype,
         cocoa_pipeline=CocoaPipelineConfig(dynamics_max_epochs=FLAGS.dynamics_max_epochs),
+        cocoa_models_from=FLAGS.cocoa_models_from,
     )
 
 

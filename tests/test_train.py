@@ -1,5 +1,6 @@
 """The vmapped trainer: kill/resume equals an uninterrupted run; vmapped seeds equal seeds run alone."""
 
+import dataclasses
 import json
 import types
 
@@ -17,7 +18,7 @@ TINY_IQL = (("net", NetConfig(hidden_dims=(16, 16), init="orthogonal")),)
 TINY_BC = (("net", NetConfig(hidden_dims=(16, 16))),)
 
 
-def write_tiny_hopper(path):
+def write_tiny_hopper(path, reward_shift=0.0):
     """A small hopper dataset in D4RL layout (random actions with a drift, so returns differ)."""
     rng = np.random.default_rng(0)
     n, ep = 600, 50
@@ -28,7 +29,7 @@ def write_tiny_hopper(path):
     data.write_d4rl_hdf5(path, {
         "observations": obs, "next_observations": next_obs,
         "actions": rng.uniform(-1, 1, size=(n, 3)).astype(np.float32),
-        "rewards": (rng.normal(size=n) + np.repeat(np.arange(n // ep), ep)).astype(np.float32),
+        "rewards": (rng.normal(size=n) + np.repeat(np.arange(n // ep), ep) + reward_shift).astype(np.float32),
         "terminals": np.zeros(n, bool), "timeouts": timeouts,
     }, {"env_name": "hopper"})
     return path
@@ -233,3 +234,27 @@ def test_cocoa_run_seed_alone_equals_the_vmapped_run(hopper_file, tmp_path):
         for k, v in r_both["metrics"].items():
             np.testing.assert_allclose(v[1], r_alone["metrics"][k][0], rtol=2e-5, atol=1e-6)
     assert both["last_k_score_per_seed"][0] != both["last_k_score_per_seed"][1]  # the seeds do differ
+
+    # Reusing the 2-seed run's models for seed 1 (any algorithm could): the same run as fitting them.
+    reuse = train(_cfg(hopper_file, num_seeds=1, first_seed=1, cocoa_models_from=str(tmp_path / "both"), **kw),
+                  tmp_path / "reuse", progress=False)
+    # (vmapped and single-seed programs agree to float rounding, hence the tolerances here and above)
+    np.testing.assert_allclose(reuse["last_k_score_per_seed"], alone["last_k_score_per_seed"], rtol=1e-5)
+    for r_reuse, r_alone in zip(_rows(tmp_path / "reuse"), rows_alone):
+        assert ("score" in r_reuse) == ("score" in r_alone)
+        if "score" in r_alone:
+            np.testing.assert_allclose(r_reuse["score"], r_alone["score"], rtol=1e-5)
+        for k, v in r_reuse["metrics"].items():
+            np.testing.assert_allclose(v, r_alone["metrics"][k], rtol=2e-5, atol=1e-6)
+    info = json.loads((tmp_path / "reuse" / "config.json").read_text())["cocoa"]
+    assert info["reused_from"] == str(tmp_path / "both") and info["global_seeds"] == [1]
+    # Models that would not be this run's are refused, naming the reason.
+    bad = [(dict(first_seed=5), r"holds the models of seeds \[0, 1\], not of \[5\]"),
+           (dict(cocoa_pipeline=dataclasses.replace(pipeline, dynamics_members=2)), r"another \['cocoa_pipeline'\]"),
+           (dict(dataset=str(write_tiny_hopper(tmp_path / "other.hdf5", reward_shift=1.0))), "fitted on other data")]
+    for i, (change, match) in enumerate(bad):
+        with pytest.raises(ValueError, match=match):
+            train(_cfg(hopper_file, **{**kw, "num_seeds": 1, "cocoa_models_from": str(tmp_path / "both"), **change}),
+                  tmp_path / f"bad{i}", progress=False)
+    with pytest.raises(ValueError, match="expected the directory of a \\+COCOA training run"):
+        train(_cfg(hopper_file, cocoa_models_from=str(tmp_path / "nowhere"), **kw), tmp_path / "bad", progress=False)
