@@ -170,8 +170,9 @@ def train_anchor_seeker(
     """Train π̃; returns ``(params, info)``.
 
     ``num_seeds=None``: one seed, ``data`` is ``[M, ·]``. ``num_seeds=S``: ``key`` is split into S seed keys
-    (or is already ``[S]`` keys, one per seed) and the result has a leading ``[S]`` axis; ``data`` must then be ``[S, M, ·]`` (one reverse data set per
-    seed) unless ``shared_data=True`` (``[M, ·]`` for all seeds).
+    (or is already ``[S]`` keys, one per seed) and the result has a leading ``[S]`` axis; ``data`` must
+    then be ``[S, M, ·]`` (one reverse data set per seed) unless ``shared_data=True`` (``[M, ·]`` for
+    all seeds).
     ``info``: ``epoch_loss`` (``[S, E]`` or ``[E]``, summed minibatch losses, NaN after a seed stopped),
     ``num_epochs`` (epochs actually trained per seed).
     """
