@@ -24,6 +24,7 @@ import numpy as np
 from flax import struct
 
 from cocoa_jax.data.tasks import normalized_score
+from cocoa_jax.prng import key_batch_shape
 
 PolicyApply = Callable[[Any, jax.Array, jax.Array | None], jax.Array]
 
@@ -71,17 +72,15 @@ def check_policy(env, policy_apply: PolicyApply, params_one: Any, deterministic:
         )
 
 
-def per_policy_keys(key: jax.Array, lead: tuple[int, ...]) -> bool:
-    """Whether ``key`` is one PRNG key (False) or one key per policy with shape ``lead`` (True).
-
-    Raw ``uint32`` keys carry a trailing key-data axis, typed keys do not."""
-    shape = key.shape if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key.shape[:-1]
+def flat_policy_keys(key: jax.Array, lead: tuple[int, ...]) -> tuple[jax.Array, bool]:
+    """``(key, False)`` for one PRNG key; ``(keys [N], True)`` for one key per policy, shape ``lead``."""
+    shape = key_batch_shape(key)
     if shape == ():
-        return False
-    if tuple(shape) != tuple(lead):
+        return key, False
+    if shape != tuple(lead):
         raise ValueError(f"evaluate: key must be one PRNG key or one per policy with shape {tuple(lead)}, "
-                         f"got keys of shape {tuple(shape)}")
-    return True
+                         f"got keys of shape {shape}")
+    return jnp.reshape(key, (math.prod(lead),) + key.shape[len(lead):]), True
 
 
 def episode_key_fns(key: jax.Array, n: int, num_episodes: int):
@@ -90,7 +89,7 @@ def episode_key_fns(key: jax.Array, n: int, num_episodes: int):
     One key: every episode's keys are split from it (episode j of policy i depends on N). Keys ``[N]``:
     policy i's episodes depend only on key i, so a policy's evaluation does not change with what else
     is evaluated in the same call (the trainer keys each (epoch, seed) snapshot this way)."""
-    if key.shape == () or (not jnp.issubdtype(key.dtype, jax.dtypes.prng_key) and key.ndim == 1):
+    if key_batch_shape(key) == ():
         k_reset, k_act = jax.random.split(key)
         return (jax.random.split(k_reset, (n, num_episodes)),
                 lambda t: jax.random.split(jax.random.fold_in(k_act, t), (n, num_episodes)))
@@ -165,8 +164,7 @@ def evaluate(env, policy_apply: PolicyApply, params: Any, key: jax.Array, num_ep
         raise ValueError(f"evaluate: max_steps must be a positive int, got {max_steps!r}")
     flat, lead = _flatten_lead(params, batch_ndim)
     check_policy(env, policy_apply, jax.tree.map(lambda x: x[0], flat), deterministic)
-    if per_policy_keys(key, lead):
-        key = jnp.reshape(key, (math.prod(lead),) + key.shape[len(lead):])
+    key, _ = flat_policy_keys(key, lead)
     ret, length, invalid = _rollout_jit(env, policy_apply, flat, key, num_episodes=num_episodes,
                                         max_steps=max_steps, deterministic=deterministic)
     if check_finite and not isinstance(invalid, jax.core.Tracer) and bool(jnp.any(invalid)):
@@ -182,9 +180,7 @@ def evaluate(env, policy_apply: PolicyApply, params: Any, key: jax.Array, num_ep
 def reset_keys(key: jax.Array, lead: tuple[int, ...], num_episodes: int) -> jax.Array:
     """The reset keys ``evaluate`` uses for each episode: ``[*lead, E]`` (for cross-checks)."""
     n = math.prod(lead)
-    if per_policy_keys(key, lead):
-        key = jnp.reshape(key, (n,) + key.shape[len(lead):])
-    keys, _ = episode_key_fns(key, n, num_episodes)
+    keys, _ = episode_key_fns(flat_policy_keys(key, lead)[0], n, num_episodes)
     return jnp.reshape(keys, lead + (num_episodes,) + keys.shape[2:])
 
 

@@ -232,6 +232,7 @@ def _eval_keys(k_eval: jax.Array, epochs: list[int], n: int, global_seeds: jax.A
     A snapshot's episodes depend only on (run seed, epoch, global seed index): not on the group size, the
     slot, or the other seeds in the run, so a seed rerun alone scores exactly as it did beside others."""
     ep = jnp.asarray(list(epochs) + [0] * (n - len(epochs)), jnp.int32)
+
     def one(e, g):
         return jax.random.fold_in(jax.random.fold_in(k_eval, e), g)
 
@@ -517,8 +518,8 @@ def _reuse_cocoa_models(cfg: TrainConfig, stored: data_lib.Transitions, fingerpr
     if not config_path.exists():
         raise ValueError(f"{where}: no {config_path}; expected the directory of a +COCOA training run")
     src_train = json.loads(config_path.read_text()).get("train", {})
-    meta_only = CheckpointStore(src / "checkpoints")
-    if not src_train.get("cocoa") or not (meta_only.directory / "cocoa_models").exists():
+    src_store = CheckpointStore(src / "checkpoints")
+    if not src_train.get("cocoa") or not (src_store.directory / "cocoa_models").exists():
         raise ValueError(f"{where}: that run has no fitted COCOA models (was it a +COCOA run past its start?)")
     diff = config_diff({k: src_train.get(k) for k in ("seed", "cocoa_pipeline")},
                        {k: jsonable(getattr(cfg, k)) for k in ("seed", "cocoa_pipeline")})
@@ -531,7 +532,7 @@ def _reuse_cocoa_models(cfg: TrainConfig, stored: data_lib.Transitions, fingerpr
         raise ValueError(f"{where}: holds the models of seeds {src_seeds}, not of {missing}")
     template = _cocoa_template(dataclasses.replace(cfg, num_seeds=len(src_seeds)), stored)
     try:
-        tree, info = meta_only.restore_named("cocoa_models", template)
+        tree, info = src_store.restore_named("cocoa_models", template)
     except (ValueError, KeyError) as e:  # other observation/action widths: other data
         raise ValueError(f"{where}: its models do not fit this run's data ({type(e).__name__}: {e})") from None
     if "data_sha256" not in info:

@@ -31,6 +31,7 @@ from flax import struct
 
 from cocoa_jax.cocoa.reverse_rollout import ReverseTransitions
 from cocoa_jax.networks import LN_EPS, Linear
+from cocoa_jax.prng import key_batch_shape
 
 Array = jax.Array
 
@@ -190,8 +191,7 @@ def train_anchor_seeker(
     data_axis = None if (single or shared_data) else 0
     init_v, epoch_v = _compiled_trainer(cfg, obs_dim, act_dim, data_axis)
 
-    batch_ndim = 1 if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else 2  # typed keys have no data axis
-    if not single and key.ndim == batch_ndim:
+    if not single and len(key_batch_shape(key)) == 1:
         if key.shape[0] != s:
             raise ValueError(f"train_anchor_seeker: {key.shape[0]} seed keys for num_seeds={s}")
         seed_keys = key

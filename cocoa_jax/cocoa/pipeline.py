@@ -23,6 +23,7 @@ from cocoa_jax import dynamics
 from cocoa_jax.cocoa.anchor_seeker import SeekerConfig, train_anchor_seeker
 from cocoa_jax.cocoa.anchors import CocoaState
 from cocoa_jax.cocoa.reverse_rollout import ReverseRolloutConfig, generate_reverse_data
+from cocoa_jax.prng import key_batch_shape
 
 log = logging.getLogger(__name__)
 
@@ -76,8 +77,7 @@ def fit_cocoa(
       holdout MSE and epochs per seed.
     """
     obs_dim, act_dim = data["observations"].shape[1], data["actions"].shape[1]
-    typed = jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
-    if key.ndim == (1 if typed else 2):  # [S] seed keys: stage keys per seed
+    if len(key_batch_shape(key)) == 1:  # [S] seed keys: stage keys per seed
         if key.shape[0] != num_seeds:
             raise ValueError(f"fit_cocoa: {key.shape[0]} seed keys for num_seeds={num_seeds}")
         k_fwd, k_rev, k_roll, k_seek = (jax.vmap(lambda k, i=i: jax.random.fold_in(k, i))(key) for i in range(4))

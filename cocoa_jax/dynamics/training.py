@@ -36,6 +36,7 @@ from cocoa_jax.dynamics.ensemble import (
     apply_network,
     init_params,
 )
+from cocoa_jax.prng import key_batch_shape
 
 Array = jax.Array
 
@@ -330,13 +331,14 @@ def train_ensemble(
     seeded = num_seeds is not None
     if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):  # typed key -> raw key data, one compiled program for both
         key = jax.random.key_data(key)
-    if seeded and key.ndim == 2:  # raw key data [S, 2]: one key per seed
-        if key.shape[0] != num_seeds:
-            raise ValueError(f"train_ensemble: {key.shape[0]} seed keys for num_seeds={num_seeds}")
+    batch = key_batch_shape(key)
+    if seeded and len(batch) == 1:  # one key per seed
+        if batch[0] != num_seeds:
+            raise ValueError(f"train_ensemble: {batch[0]} seed keys for num_seeds={num_seeds}")
         keys = key
-    elif key.ndim != 1:
+    elif batch:
         raise ValueError(f"train_ensemble: key must be one PRNG key{' or [num_seeds] keys' if seeded else ''}, "
-                         f"got key data of shape {key.shape}")
+                         f"got keys of shape {batch}")
     else:
         keys = jax.random.split(key, num_seeds) if seeded else key
     key_aval = jax.ShapeDtypeStruct(keys.shape, keys.dtype)

@@ -139,7 +139,7 @@ def evaluate_cpu(name: str, policy_apply, params, key: jax.Array, num_episodes: 
 
     ``num_workers``: worker processes; default all cores, or none (0: step every env in this
     process) for at most 16 episodes."""
-    from cocoa_jax.evaluation import _flatten_lead, per_policy_keys  # shared params and key handling
+    from cocoa_jax.evaluation import _flatten_lead, flat_policy_keys  # shared params and key handling
 
     name, version = parse_env_name(name, version)
     flat, lead = _flatten_lead(params, batch_ndim)
@@ -148,9 +148,8 @@ def evaluate_cpu(name: str, policy_apply, params, key: jax.Array, num_episodes: 
     if num_workers is None:
         num_workers = 0 if total <= 16 else (os.cpu_count() or 1)
     num_workers = min(num_workers, total)
-    per_policy = per_policy_keys(key, lead)
+    key, per_policy = flat_policy_keys(key, lead)
     if per_policy:  # policy i's episodes depend only on its own key
-        key = jnp.reshape(key, (n,) + key.shape[len(lead):])
         seeds = np.asarray(jax.vmap(lambda k: jax.random.randint(k, (e,), 0, 2**31 - 1))(key)).reshape(total)
     else:
         seeds = np.asarray(jax.random.randint(key, (total,), 0, 2**31 - 1))
