@@ -14,7 +14,7 @@ import json
 import os
 import pathlib
 import tempfile
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import orbax.checkpoint as ocp
@@ -61,11 +61,17 @@ class CheckpointStore:
     def latest_step(self) -> int | None:
         return self._manager.latest_step()
 
-    def restore_latest(self, template: Any) -> tuple[Any, dict] | None:
-        """(tree, meta) of the newest checkpoint, shaped like ``template``; None if there is none."""
+    def restore_latest(self, template: Any | Callable[[dict], Any]) -> tuple[Any, dict] | None:
+        """(tree, meta) of the newest checkpoint, shaped like ``template``; None if there is none.
+
+        ``template`` may be a function of the checkpoint's meta, for trees whose shapes the meta
+        records (e.g. buffers saved only as far as they are filled)."""
         step = self.latest_step()
         if step is None:
             return None
+        if callable(template):
+            meta = self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+            template = template(meta)
         abstract = _abstract(_drop_empty(template))
         out = self._manager.restore(step, args=ocp.args.Composite(tree=ocp.args.StandardRestore(abstract),
                                                                   meta=ocp.args.JsonRestore()))
@@ -100,7 +106,7 @@ def _refill_empty(template: Any, restored: Any) -> Any:
 
     it = iter(jax.tree.leaves(restored))  # the non-empty leaves, in the template's order
     flat, treedef = jax.tree.flatten(template)
-    out = [x if np.size(x) == 0 else next(it) for x in flat]
+    out = [np.zeros(np.shape(x), x.dtype) if np.size(x) == 0 else next(it) for x in flat]  # x may be abstract
     return jax.tree.unflatten(treedef, out)
 
 

@@ -371,12 +371,29 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     # Resume: the checkpoint holds states, snapshots, the pending learning-curve group and the epoch;
     # logs are cut back to the last row written (rows waiting for their group's scores are rewritten).
     start_epoch, history = 0, []
-    restored = store.restore_latest({"states": states, "snapshots": snapshots, "curve": group.buffer})
+    # Only the filled part of the two actor buffers is saved (the rest is zeros): for IQL+COCOA at 4
+    # seeds that is ~7 instead of ~40 MB per checkpoint, small enough to carry a run between machines.
+    def filled_snapshots(epoch):
+        return min(last_k, max(0, epoch - (cfg.epochs - last_k)))
+
+    def checkpoint_tree(states, snapshots, curve, n_snapshots, n_curve):
+        return {"states": states, "snapshots": jax.tree.map(lambda b: b[:n_snapshots], snapshots),
+                "curve": jax.tree.map(lambda b: b[:n_curve], curve)}
+
+    def restore_template(meta):
+        n_snapshots, n_curve = filled_snapshots(meta["epoch"]), len(meta["pending_evals"])
+        return jax.eval_shape(lambda *trees: checkpoint_tree(*trees, n_snapshots, n_curve),
+                              states, snapshots, group.buffer)
+
+    restored = store.restore_latest(restore_template)
     if restored is not None:
         tree, meta = restored
-        states, snapshots = placement.seeds(tree["states"]), tree["snapshots"]
+        refill = lambda full, part: full.at[:part.shape[0]].set(part)
+        states = placement.seeds(tree["states"])
+        snapshots = jax.tree.map(refill, snapshots, tree["snapshots"])
         start_epoch, history = meta["epoch"], meta["history"]
-        group.buffer, group.epochs = tree["curve"], list(meta["pending_evals"])
+        group.buffer = jax.tree.map(refill, group.buffer, tree["curve"])
+        group.epochs = list(meta["pending_evals"])
         log.info("resumed from epoch %d", start_epoch)
     written_epoch = group.epochs[0] - 1 if group.epochs else start_epoch
     held = [row for row in history if row["epoch"] > written_epoch]  # rows waiting for scores
@@ -407,7 +424,8 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     bar = _progress(progress, cfg.epochs, start_epoch, f"{cfg.algo}{'+cocoa' if cfg.cocoa else ''} {cfg.task}")
 
     def save(epoch):
-        store.save(epoch, {"states": states, "snapshots": snapshots, "curve": group.buffer},
+        store.save(epoch, checkpoint_tree(states, snapshots, group.buffer, filled_snapshots(epoch),
+                                          len(group.epochs)),
                    {"epoch": epoch, "history": history, "pending_evals": group.epochs})
 
     try:

@@ -59,8 +59,12 @@ def _final_states(cfg, workdir, act_dim=3, obs_dim=11):
     def stack(n):
         return jax.eval_shape(lambda s: jax.tree.map(lambda x: jnp.zeros((n,) + x.shape, x.dtype),
                                                      algo.policy_params(s).actor), template)
-    tree, meta = CheckpointStore(workdir / "checkpoints").restore_latest(
-        {"states": template, "snapshots": stack(last_k), "curve": stack(cfg.curve_group_size("cpu"))})
+    # A checkpoint holds the actor buffers only as far as they are filled: the last-k snapshots taken
+    # so far and the pending curve group.
+    def shapes(meta):
+        taken = min(last_k, max(0, meta["epoch"] - (cfg.epochs - last_k)))
+        return {"states": template, "snapshots": stack(taken), "curve": stack(len(meta["pending_evals"]))}
+    tree, meta = CheckpointStore(workdir / "checkpoints").restore_latest(shapes)
     return tree["states"], meta
 
 
