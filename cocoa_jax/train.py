@@ -308,12 +308,20 @@ def _check_resume_config(cfg: TrainConfig, workdir: pathlib.Path, store: Checkpo
 
 
 def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = True,
-          stop_after: int | None = None) -> dict[str, Any]:
+          stop_after: int | None = None, time_budget_s: float | None = None) -> dict[str, Any]:
     """Train (or resume) a run in ``workdir``; returns the summary (also written to summary.json).
 
     ``stop_after``: return after this many epochs of this call (the run stays resumable) — to fit a
     long run into limited time slots, and for the kill/resume test.
+
+    ``time_budget_s``: return, resumable, at the first epoch boundary where another epoch as slow as
+    the slowest so far (its evaluation included) would end past this many seconds of the call (data
+    loading and COCOA fitting count). The pending learning-curve group is scored first (a snapshot's
+    score does not depend on when or with whom it is evaluated), so the last checkpoint holds no
+    curve snapshots: the smallest a run gets, to carry between machines. Its evaluation and the save
+    come on top of the budget.
     """
+    t_call = time.perf_counter()
     workdir = pathlib.Path(workdir).expanduser()
     workdir.mkdir(parents=True, exist_ok=True)
     task = data_lib.parse_task(cfg.task)
@@ -428,6 +436,13 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
                                           len(group.epochs)),
                    {"epoch": epoch, "history": history, "pending_evals": group.epochs})
 
+    slowest_epoch_s, stopped_on_time = 0.0, False  # compile excluded
+
+    def out_of_time(epoch):
+        if time_budget_s is None or epoch >= end_epoch:
+            return False
+        return time.perf_counter() - t_call + slowest_epoch_s > time_budget_s
+
     try:
         for epoch in range(start_epoch + 1, end_epoch + 1):
             t0 = time.perf_counter()
@@ -458,15 +473,27 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
                 if scored:
                     post["score"] = f"{np.mean(scored[-1]['score']):.1f}"
                 bar.set_postfix(post)
-            if epoch % cfg.checkpoint_every == 0 or epoch == cfg.epochs:
+            if epoch > start_epoch + 1:
+                slowest_epoch_s = max(slowest_epoch_s, time.perf_counter() - t0)
+            stopping = out_of_time(epoch)
+            if stopping and group.epochs:
+                score_group()
+                for r in held:
+                    logger.write(r)
+                held.clear()
+            if epoch % cfg.checkpoint_every == 0 or epoch == cfg.epochs or stopping:
                 save(epoch)
+            if stopping:
+                log.info("time budget of %.0f s: stopping after epoch %d", time_budget_s, epoch)
+                end_epoch, stopped_on_time = epoch, True
+                break
     finally:
         if bar is not None:
             bar.close()
         logger.close()
 
     if end_epoch < cfg.epochs:
-        if end_epoch % cfg.checkpoint_every:
+        if end_epoch % cfg.checkpoint_every and not stopped_on_time:  # that stop saved already
             save(end_epoch)
         return {"complete": False, "epoch": end_epoch, "workdir": str(workdir)}
 

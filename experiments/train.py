@@ -57,6 +57,8 @@ flags.DEFINE_enum("compute_dtype", "float32", ["float32", "bfloat16"],
 flags.DEFINE_bool("deterministic_gpu", False, "XLA:GPU deterministic reductions/scatters (MJX physics is "
                   "otherwise not run-to-run reproducible on a GPU; slower).")
 flags.DEFINE_integer("stop_after", None, "Return after this many epochs (resume later with the same command).")
+flags.DEFINE_float("time_budget_s", None, "Return, resumable, before this many seconds of this call are spent "
+                   "(COCOA fitting included; the pending curve evaluation and the last save come on top).")
 
 
 def build_config():
@@ -109,7 +111,7 @@ def main(argv):
             from cocoa_jax.datasets.registry import default_workers, get_dataset
 
             get_dataset(cfg.task, size=cfg.dataset_size, workers=default_workers(cfg.dataset_size))
-        summary = train(cfg, FLAGS.workdir, stop_after=FLAGS.stop_after)
+        summary = train(cfg, FLAGS.workdir, stop_after=FLAGS.stop_after, time_budget_s=FLAGS.time_budget_s)
     except DatasetError as e:  # a bad or mismatched dataset: the message names file, key and expectation
         raise SystemExit(f"error: {e}") from None
     if not summary["complete"]:

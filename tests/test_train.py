@@ -117,6 +117,17 @@ def test_grouped_curve_evaluation_resumes_mid_group(hopper_file, tmp_path):
     assert _rows(tmp_path / "resumed") == rows
     assert resumed["last_k_score_per_seed"] == straight["last_k_score_per_seed"]
 
+    # A time-budget stop (a budget of 0 s: after the first epoch of the call) scores the pending group
+    # early, so its checkpoint holds no curve snapshots; the run still ends as the straight one.
+    train(cfg, tmp_path / "budget", progress=False, stop_after=2)
+    part = train(cfg, tmp_path / "budget", progress=False, time_budget_s=0.0)
+    _, meta = _final_states(cfg, tmp_path / "budget")
+    assert part["epoch"] == meta["epoch"] == 3 and meta["pending_evals"] == []
+    assert _rows(tmp_path / "budget") == rows[:3]  # epoch 2 scored alone, as in its group of the straight run
+    budget = train(cfg, tmp_path / "budget", progress=False)
+    assert _rows(tmp_path / "budget") == rows
+    assert budget["last_k_score_per_seed"] == straight["last_k_score_per_seed"]
+
     # Grouping changes when scores are computed, never the training itself.
     ungrouped = _cfg(hopper_file, epochs=8, eval_group=1, checkpoint_every=3)
     train(ungrouped, tmp_path / "ungrouped", progress=False)
