@@ -155,6 +155,9 @@ def prepare_transitions(cfg: TrainConfig, raw: data_lib.RawDataset) -> tuple[dat
     if cfg.algo == "iql":  # IQL's MuJoCo reward scaling (offlinerlkit.md §4.2)
         t, factor = data_lib.scale_rewards_by_return_range(t)
         info["reward_scale"] = factor
+    # What the updates sample from; a resumed run checks it (the file at --dataset may have changed).
+    info["sha256"] = _data_fingerprint({"observations": t.observations, "actions": t.actions, "rewards": t.rewards,
+                                        "next_observations": t.next_observations, "terminals": t.terminals})
     return t, info
 
 
@@ -287,8 +290,8 @@ def _resolve_eval_group(cfg: TrainConfig, workdir: pathlib.Path, actor_bytes: Ca
 RESUME_FREE_FIELDS = ("checkpoint_every", "shard_seeds", "cocoa_models_from")  # models: saved at the start
 
 
-def _check_resume_config(cfg: TrainConfig, workdir: pathlib.Path, store: CheckpointStore) -> None:
-    """Refuse to resume ``workdir`` under another config (before orbax meets mismatched shapes).
+def _check_resume_config(cfg: TrainConfig, workdir: pathlib.Path, store: CheckpointStore, data_sha256: str) -> None:
+    """Refuse to resume ``workdir`` under another config or other data (before orbax meets mismatched shapes).
 
     A fresh run writes its TrainConfig to config.json at once, so even the COCOA models saved before
     the first epoch are guarded."""
@@ -301,10 +304,16 @@ def _check_resume_config(cfg: TrainConfig, workdir: pathlib.Path, store: Checkpo
     if not config_path.exists():
         raise ValueError(f"{config_path}: missing, but {store.directory} holds checkpoints; cannot tell "
                          f"which config they belong to (train into a new directory)")
-    diff = config_diff(json.loads(config_path.read_text()).get("train", {}), current, ignore=RESUME_FREE_FIELDS)
+    saved = json.loads(config_path.read_text())
+    diff = config_diff(saved.get("train", {}), current, ignore=RESUME_FREE_FIELDS)
     if diff:
         raise ValueError(f"{config_path}: the run in {workdir} was started with another TrainConfig "
                          f"(differs in {diff}); resume with the same settings or train into a new directory")
+    started_on = saved.get("data", {}).get("sha256")
+    if started_on is not None and started_on != data_sha256:
+        raise ValueError(f"{cfg.dataset or cfg.task}: its transitions (sha256 {data_sha256[:12]}…) are not the "
+                         f"ones the run in {workdir} started on ({started_on[:12]}…, {config_path}); resume with "
+                         f"the same data or train into a new directory")
 
 
 def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = True,
@@ -350,7 +359,7 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
 
     store = CheckpointStore(workdir / "checkpoints")
     cfg = _resolve_eval_group(cfg, workdir, lambda: _actor_bytes(cfg, obs_dim, act_dim, algo_cfg))
-    _check_resume_config(cfg, workdir, store)
+    _check_resume_config(cfg, workdir, store, data_info["sha256"])
     cocoa_state, cocoa_info = None, {}
     if cfg.cocoa:
         t0 = time.perf_counter()
@@ -546,7 +555,7 @@ def _cocoa_models(cfg: TrainConfig, raw, key, store: CheckpointStore, progress: 
 
 
 def _data_fingerprint(arrays: dict[str, np.ndarray]) -> str:
-    """sha256 of the arrays the COCOA models are fitted on (keys sorted; dtype, shape and bytes)."""
+    """sha256 of named arrays (keys sorted; dtype, shape and bytes): the training data, the COCOA models' data."""
     h = hashlib.sha256()
     for name in sorted(arrays):
         a = np.ascontiguousarray(arrays[name])

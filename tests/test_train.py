@@ -197,6 +197,15 @@ def test_bad_config_and_mismatched_dataset(hopper_file, tmp_path):
     # A hopper file given for a walker2d task: the loader names the key and the expected width.
     with pytest.raises(data.DatasetError, match=r"'observations' has shape \(600, 11\), expected \(N, 17\)"):
         train(_cfg(hopper_file, task="walker2d-medium-v2"), tmp_path / "bad", progress=False)
+    # Resuming on a file whose content changed at the same path is refused; the original data resume.
+    changed = write_tiny_hopper(tmp_path / "hopper_medium-v2.hdf5")
+    train(_cfg(changed, epochs=2), tmp_path / "run", progress=False, stop_after=1)
+    write_tiny_hopper(changed, reward_shift=1.0)
+    with pytest.raises(ValueError, match=r"hopper_medium-v2.hdf5: its transitions \(sha256 .*\) are not the ones "
+                                         r"the run in .* started on"):
+        train(_cfg(changed, epochs=2), tmp_path / "run", progress=False)
+    write_tiny_hopper(changed)
+    assert train(_cfg(changed, epochs=2), tmp_path / "run", progress=False)["complete"]
 
 
 def test_scan_mean_metrics_equals_the_mean_of_the_stacked_metrics():
