@@ -173,12 +173,8 @@ def _algorithm(name: str, obs_dim: int, act_dim: int, config: algos.AlgoConfig,
 
     ``seeker``: for +COCOA, the anchor seeker the pipeline trains (its network must match the fitted
     parameters); None: the default seeker network."""
-    anchor_fn = None if seeker is None else _anchor_fn(config, act_dim, seeker)
+    anchor_fn = None if seeker is None else algos.default_anchor_fn(config, act_dim, seeker=seeker.network(act_dim))
     return algos.make_algorithm(name, obs_dim, act_dim, config=config, anchor_fn=anchor_fn)
-
-
-def _anchor_fn(config: algos.AlgoConfig, act_dim: int, seeker: SeekerConfig):
-    return algos.default_anchor_fn(config, act_dim, seeker=seeker.network(act_dim))
 
 
 @functools.lru_cache(maxsize=16)
@@ -371,9 +367,8 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     states = placement.seeds(_init_fn(algo)(init_keys, cocoa_state))
     anchors = None
     if cfg.cocoa and cfg.precompute_anchors:
-        anchor_fn = _anchor_fn(algo_cfg, act_dim, cfg.cocoa_pipeline.seeker)
         anchors = jax.jit(jax.vmap(lambda s: precompute_dataset_anchors(
-            anchor_fn, s, device_data.observations, device_data.next_observations)))(cocoa_state)
+            algo.anchor_fn, s, device_data.observations, device_data.next_observations)))(cocoa_state)
     epoch_fn = make_epoch_fn(algo, cfg.steps_per_epoch, cfg.batch_size, anchors is not None)
 
     eval_backend = _eval_backend(cfg)

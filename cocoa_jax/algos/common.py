@@ -197,6 +197,8 @@ class Algorithm:
     * ``update(state, batch, key) -> (state, metrics)``
     * ``act(policy_params, obs, key, deterministic=True) -> action``
     * ``policy_params(state) -> PolicyParams``
+    * ``anchor_fn(cocoa_state, obs, key) -> anchors``: the anchor function update and act use (+COCOA;
+      None alone)
     """
 
     name: str
@@ -207,3 +209,4 @@ class Algorithm:
     update: Callable
     act: Callable
     policy_params: Callable
+    anchor_fn: Callable | None = None

@@ -86,4 +86,5 @@ def make_algorithm(name: str, obs_dim: int, act_dim: int, config: AlgoConfig | N
         update=mod.make_update(config, act_dim, anchor_fn),
         act=mod.make_act(config, act_dim, anchor_fn),
         policy_params=mod.policy_params,
+        anchor_fn=anchor_fn,
     )
