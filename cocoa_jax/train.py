@@ -384,7 +384,8 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     # logs are cut back to the last row written (rows waiting for their group's scores are rewritten).
     start_epoch, history = 0, []
     # Only the filled part of the two actor buffers is saved (the rest is zeros): for IQL+COCOA at 4
-    # seeds that is ~7 instead of ~40 MB per checkpoint, small enough to carry a run between machines.
+    # seeds, 13.8 MB of state plus ~1 MB per held snapshot instead of all 36 (~40 MB on disk), small
+    # enough to carry a run between machines.
     def filled_snapshots(epoch):
         return min(last_k, max(0, epoch - (cfg.epochs - last_k)))
 
