@@ -441,7 +441,13 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
                                           len(group.epochs)),
                    {"epoch": epoch, "history": history, "pending_evals": group.epochs})
 
-    slowest_epoch_s, stopped_on_time = 0.0, False  # compile excluded
+    slowest_epoch_s = 0.0  # compile excluded
+
+    def write_held():
+        """The held rows go to the logs, in order (call when nothing waits for scores)."""
+        for r in held:
+            logger.write(r)
+        held.clear()
 
     def out_of_time(epoch):
         if time_budget_s is None or epoch >= end_epoch:
@@ -467,10 +473,8 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
                 group.add(epoch, algo.policy_params(states).actor)
             if group.full_at(epoch):
                 score_group()
-            if not group.epochs:  # nothing waits for scores: the held rows go to the logs, in order
-                for r in held:
-                    logger.write(r)
-                held.clear()
+            if not group.epochs:  # nothing waits for scores
+                write_held()
             if bar is not None:
                 bar.update(1)
                 post = {"loss": f"{_headline(metrics):.3g}"}
@@ -481,25 +485,22 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
             if epoch > start_epoch + 1:
                 slowest_epoch_s = max(slowest_epoch_s, time.perf_counter() - t0)
             stopping = out_of_time(epoch)
-            if stopping and group.epochs:
-                score_group()
-                for r in held:
-                    logger.write(r)
-                held.clear()
-            if epoch % cfg.checkpoint_every == 0 or epoch == cfg.epochs or stopping:
-                save(epoch)
             if stopping:
                 log.info("time budget of %.0f s: stopping after epoch %d", time_budget_s, epoch)
-                end_epoch, stopped_on_time = epoch, True
+                end_epoch = epoch
+                if group.epochs:
+                    score_group()
+                    write_held()
+            if epoch % cfg.checkpoint_every == 0 or epoch == end_epoch:
+                save(epoch)
+            if stopping:
                 break
     finally:
         if bar is not None:
             bar.close()
         logger.close()
 
-    if end_epoch < cfg.epochs:
-        if end_epoch % cfg.checkpoint_every and not stopped_on_time:  # that stop saved already
-            save(end_epoch)
+    if end_epoch < cfg.epochs:  # stopped early; the loop saved the last epoch
         return {"complete": False, "epoch": end_epoch, "workdir": str(workdir)}
 
     # The paper's metric: the last k epochs' policies, evaluated together in one call.

@@ -31,7 +31,7 @@ from flax import struct
 
 from cocoa_jax.cocoa.reverse_rollout import ReverseTransitions
 from cocoa_jax.networks import LN_EPS, Linear
-from cocoa_jax.prng import key_batch_shape
+from cocoa_jax.prng import seed_keys
 
 Array = jax.Array
 
@@ -191,19 +191,14 @@ def train_anchor_seeker(
     data_axis = None if (single or shared_data) else 0
     init_v, epoch_v = _compiled_trainer(cfg, obs_dim, act_dim, data_axis)
 
-    if not single and len(key_batch_shape(key)) == 1:
-        if key.shape[0] != s:
-            raise ValueError(f"train_anchor_seeker: {key.shape[0]} seed keys for num_seeds={s}")
-        seed_keys = key
-    else:
-        seed_keys = jax.random.split(key, s) if not single else key[None]
-    state = init_v(seed_keys)
+    keys = key[None] if single else seed_keys(key, s, "train_anchor_seeker")
+    state = init_v(keys)
     es = early_stop_init(s)
     losses = np.full((s, cfg.max_epochs), np.nan)
     n_epochs = np.zeros(s, np.int64)
     for e in range(cfg.max_epochs):
         active = ~es.stopped
-        state, loss = epoch_v(state, data, seed_keys, jnp.int32(e + 1), jnp.asarray(active))
+        state, loss = epoch_v(state, data, keys, jnp.int32(e + 1), jnp.asarray(active))
         loss = np.asarray(loss)
         losses[active, e] = loss[active]
         n_epochs += active

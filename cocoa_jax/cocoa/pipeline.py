@@ -23,7 +23,7 @@ from cocoa_jax import dynamics
 from cocoa_jax.cocoa.anchor_seeker import SeekerConfig, train_anchor_seeker
 from cocoa_jax.cocoa.anchors import CocoaState
 from cocoa_jax.cocoa.reverse_rollout import ReverseRolloutConfig, generate_reverse_data
-from cocoa_jax.prng import key_batch_shape
+from cocoa_jax.prng import key_batch_shape, seed_keys
 
 log = logging.getLogger(__name__)
 
@@ -77,9 +77,8 @@ def fit_cocoa(
       holdout MSE and epochs per seed.
     """
     obs_dim, act_dim = data["observations"].shape[1], data["actions"].shape[1]
-    if len(key_batch_shape(key)) == 1:  # [S] seed keys: stage keys per seed
-        if key.shape[0] != num_seeds:
-            raise ValueError(f"fit_cocoa: {key.shape[0]} seed keys for num_seeds={num_seeds}")
+    if key_batch_shape(key):  # [S] seed keys: stage keys per seed
+        key = seed_keys(key, num_seeds, "fit_cocoa")  # checks the count
         k_fwd, k_rev, k_roll, k_seek = (jax.vmap(lambda k, i=i: jax.random.fold_in(k, i))(key) for i in range(4))
         roll_keys = k_roll
     else:

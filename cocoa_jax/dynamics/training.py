@@ -36,7 +36,7 @@ from cocoa_jax.dynamics.ensemble import (
     apply_network,
     init_params,
 )
-from cocoa_jax.prng import key_batch_shape
+from cocoa_jax.prng import key_batch_shape, seed_keys
 
 Array = jax.Array
 
@@ -331,16 +331,12 @@ def train_ensemble(
     seeded = num_seeds is not None
     if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):  # typed key -> raw key data, one compiled program for both
         key = jax.random.key_data(key)
-    batch = key_batch_shape(key)
-    if seeded and len(batch) == 1:  # one key per seed
-        if batch[0] != num_seeds:
-            raise ValueError(f"train_ensemble: {batch[0]} seed keys for num_seeds={num_seeds}")
-        keys = key
-    elif batch:
-        raise ValueError(f"train_ensemble: key must be one PRNG key{' or [num_seeds] keys' if seeded else ''}, "
-                         f"got keys of shape {batch}")
+    if seeded:
+        keys = seed_keys(key, num_seeds, "train_ensemble")
+    elif key_batch_shape(key):
+        raise ValueError(f"train_ensemble: key must be one PRNG key, got keys of shape {key_batch_shape(key)}")
     else:
-        keys = jax.random.split(key, num_seeds) if seeded else key
+        keys = key
     key_aval = jax.ShapeDtypeStruct(keys.shape, keys.dtype)
 
     t0 = time.perf_counter()
