@@ -384,25 +384,29 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     # logs are cut back to the last row written (rows waiting for their group's scores are rewritten).
     start_epoch, history = 0, []
     # Only the filled part of the two actor buffers is saved (the rest is zeros): for IQL+COCOA at 4
-    # seeds, 13.8 MB of state plus ~1 MB per held snapshot instead of all 36 (~40 MB on disk), small
-    # enough to carry a run between machines.
+    # seeds, 14 MB of state plus ~1 MB per held snapshot instead of all 36, small enough to carry a run
+    # between machines.
     def filled_snapshots(epoch):
         return min(last_k, max(0, epoch - (cfg.epochs - last_k)))
 
-    def checkpoint_tree(states, snapshots, curve, n_snapshots, n_curve):
-        return {"states": states, "snapshots": jax.tree.map(lambda b: b[:n_snapshots], snapshots),
+    # The frozen COCOA models (14 MB at 4 seeds) are not in the step checkpoints: they never change
+    # and are saved once, as "cocoa_models", and restored from there above.
+    def checkpoint_tree(states, snapshots, curve, n_snapshots, n_curve, with_cocoa=False):
+        return {"states": states if with_cocoa else states.replace(cocoa=None),
+                "snapshots": jax.tree.map(lambda b: b[:n_snapshots], snapshots),
                 "curve": jax.tree.map(lambda b: b[:n_curve], curve)}
 
     def restore_template(meta):
         n_snapshots, n_curve = filled_snapshots(meta["epoch"]), len(meta["pending_evals"])
-        return jax.eval_shape(lambda *trees: checkpoint_tree(*trees, n_snapshots, n_curve),
+        with_cocoa = not meta.get("cocoa_models_apart", False)  # checkpoints written before the split
+        return jax.eval_shape(lambda *trees: checkpoint_tree(*trees, n_snapshots, n_curve, with_cocoa),
                               states, snapshots, group.buffer)
 
     restored = store.restore_latest(restore_template)
     if restored is not None:
         tree, meta = restored
         refill = lambda full, part: full.at[:part.shape[0]].set(part)
-        states = placement.seeds(tree["states"])
+        states = placement.seeds(tree["states"].replace(cocoa=states.cocoa))
         snapshots = jax.tree.map(refill, snapshots, tree["snapshots"])
         start_epoch, history = meta["epoch"], meta["history"]
         group.buffer = jax.tree.map(refill, group.buffer, tree["curve"])
@@ -439,7 +443,7 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     def save(epoch):
         store.save(epoch, checkpoint_tree(states, snapshots, group.buffer, filled_snapshots(epoch),
                                           len(group.epochs)),
-                   {"epoch": epoch, "history": history, "pending_evals": group.epochs})
+                   {"epoch": epoch, "history": history, "pending_evals": group.epochs, "cocoa_models_apart": True})
 
     slowest_epoch_s = 0.0  # compile excluded
 

@@ -240,7 +240,15 @@ def test_cocoa_run_seed_alone_equals_the_vmapped_run(hopper_file, tmp_path):
     net = NetConfig(cocoa=True, hidden_dims=(8,), tr_hidden_dims=(8,), embedding_dim=2)
     kw = dict(algo="bc", cocoa=True, epochs=2, eval_every=1, last_k=1, algo_overrides=(("net", net),),
               cocoa_pipeline=pipeline)
-    both = train(_cfg(hopper_file, **kw), tmp_path / "both", progress=False)
+    # The 2-seed run is killed after epoch 1 and resumed: its step checkpoints hold the training state
+    # without the frozen models, which are saved once apart and restored from there.
+    train(_cfg(hopper_file, checkpoint_every=1, **kw), tmp_path / "both", progress=False, stop_after=1)
+    steps = tmp_path / "both" / "checkpoints" / "steps"
+    import orbax.checkpoint as ocp
+    with ocp.StandardCheckpointer() as ckptr:
+        saved = ckptr.metadata(steps / "1" / "tree").item_metadata.tree["states"]
+    assert saved["cocoa"] is None and {"actor", "step"} <= set(saved), saved["cocoa"]
+    both = train(_cfg(hopper_file, checkpoint_every=1, **kw), tmp_path / "both", progress=False)
     alone = train(_cfg(hopper_file, num_seeds=1, first_seed=1, **kw), tmp_path / "alone", progress=False)
     models = {}
     for name, n in (("both", 2), ("alone", 1)):
