@@ -1,0 +1,61 @@
+#!/usr/bin/env bash
+# One leg of a long training run on a time-limited machine (e.g. a GPU slot of ~10 minutes) that does
+# not keep its disk between slots. Run from the repository root, with the project on PYTHONPATH:
+#
+#   OUT=<folder to ship back> bash experiments/run_leg.sh NAME SECONDS [experiments.train flags...]
+#
+# 1. Generates the task's dataset (TASK, default hopper-medium-v2) into /tmp/ds unless DS names a file.
+#    Generation is deterministic, so every leg trains on the same bytes (the run checks their sha256).
+# 2. Restores /tmp/runs/NAME from runs_carry/NAME.tgz.part* when this machine does not have it, and
+#    unpacks any runs_carry/*.tgz (e.g. another run's COCOA models, for --cocoa_models_from).
+# 3. Trains with --time_budget_s so that the leg ends SECONDS after this script started, with a margin
+#    for the final evaluation, the save and the packing.
+# 4. Ships the run to $OUT: if complete, NAME_small.tgz (logs, summary, plot; no checkpoints) and
+#    NAME_models.tgz (its fitted COCOA models, if any); otherwise NAME.tgz.partNN, 15 MiB pieces of
+#    the run with only its newest step checkpoint. Copy those into runs_carry/ for the next leg.
+set -u
+NAME=$1; SECONDS_TOTAL=$2; shift 2
+T0=$(date +%s)
+OUT=${OUT:?set OUT to the folder to ship back}
+TASK=${TASK:-hopper-medium-v2}
+MARGIN=${MARGIN:-50}
+mkdir -p /tmp/runs /tmp/ds "$OUT"
+LOG=$OUT/log_$NAME.txt
+if [ -z "${DS:-}" ]; then
+  ENV=${TASK%%-*}; REST=${TASK#*-}; KIND=${REST%-v*}
+  DS=$(ls /tmp/ds/${ENV}_${KIND}-v*.hdf5 2>/dev/null | head -1)
+  if [ -z "$DS" ]; then
+    JAX_PLATFORMS=cpu python3 -m experiments.make_datasets --envs=$ENV --kinds=$KIND --check=false \
+      --collect_workers=$(nproc) --out=/tmp/ds > "$OUT/log_ds_$NAME.txt" 2>&1 \
+      || { echo "dataset generation failed"; tail -20 "$OUT/log_ds_$NAME.txt"; exit 1; }
+    DS=$(ls /tmp/ds/${ENV}_${KIND}-v*.hdf5 | head -1)
+  fi
+fi
+sha256sum "$DS" | tee -a "$LOG"
+for carried in runs_carry/*.tgz; do
+  [ -f "$carried" ] && tar xzf "$carried" -C /tmp/runs
+done
+if [ ! -d /tmp/runs/$NAME ] && ls runs_carry/$NAME.tgz.part* > /dev/null 2>&1; then
+  cat runs_carry/$NAME.tgz.part* | tar xz -C /tmp/runs && echo "restored $NAME from runs_carry" | tee -a "$LOG"
+fi
+BUDGET=$(( SECONDS_TOTAL - ($(date +%s) - T0) - MARGIN ))
+echo "leg $NAME: training budget ${BUDGET} s on $(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null || echo cpu)" | tee -a "$LOG"
+if [ $BUDGET -gt 30 ]; then
+  python3 -m experiments.train --task=$TASK --workdir=/tmp/runs/$NAME --dataset="$DS" \
+    --time_budget_s=$BUDGET "$@" >> "$LOG" 2>&1
+fi
+tail -15 "$LOG"
+cd /tmp/runs
+if [ -f $NAME/summary.json ]; then
+  tar czf "$OUT/${NAME}_small.tgz" --exclude=$NAME/checkpoints $NAME
+  if [ -d $NAME/checkpoints/cocoa_models ] && [[ "$*" != *cocoa_models_from* ]]; then
+    tar czf "$OUT/${NAME}_models.tgz" $NAME/config.json $NAME/checkpoints/cocoa_models
+  fi
+else
+  STEPS=$(ls $NAME/checkpoints/steps 2>/dev/null | grep -E '^[0-9]+$' | sort -n)
+  LAST=$(echo "$STEPS" | tail -1)
+  EXCLUDE=()
+  for s in $STEPS; do [ "$s" != "$LAST" ] && EXCLUDE+=(--exclude=$NAME/checkpoints/steps/$s); done
+  tar czf - "${EXCLUDE[@]}" $NAME | split -b 15M -d - "$OUT/$NAME.tgz.part"
+fi
+ls -la "$OUT"
