@@ -7,6 +7,7 @@ import types
 import jax
 import jax.numpy as jnp
 import numpy as np
+import orbax.checkpoint as ocp
 import pytest
 
 from cocoa_jax import algos, data
@@ -244,7 +245,6 @@ def test_cocoa_run_seed_alone_equals_the_vmapped_run(hopper_file, tmp_path):
     # without the frozen models, which are saved once apart and restored from there.
     train(_cfg(hopper_file, checkpoint_every=1, **kw), tmp_path / "both", progress=False, stop_after=1)
     steps = tmp_path / "both" / "checkpoints" / "steps"
-    import orbax.checkpoint as ocp
     with ocp.StandardCheckpointer() as ckptr:
         saved = ckptr.metadata(steps / "1" / "tree").item_metadata.tree["states"]
     assert saved["cocoa"] is None and {"actor", "step"} <= set(saved), saved["cocoa"]
