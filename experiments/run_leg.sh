@@ -22,13 +22,14 @@ MARGIN=${MARGIN:-50}
 mkdir -p /tmp/runs /tmp/ds "$OUT"
 LOG=$OUT/log_$NAME.txt
 if [ -z "${DS:-}" ]; then
-  ENV=${TASK%%-*}; REST=${TASK#*-}; KIND=${REST%-v*}
-  DS=$(ls /tmp/ds/${ENV}_${KIND}-v*.hdf5 2>/dev/null | head -1)
-  if [ -z "$DS" ]; then
+  # The task's env, kind and D4RL file name, as the library parses them (medium-replay -> medium_replay).
+  read -r ENV KIND FILE < <(python3 -c "from cocoa_jax.data import parse_task; t = parse_task('$TASK'); \
+print(t.env.name, t.kind, t.d4rl_filename)") || { echo "bad TASK=$TASK"; exit 1; }
+  DS=/tmp/ds/$FILE
+  if [ ! -f "$DS" ]; then
     JAX_PLATFORMS=cpu python3 -m experiments.make_datasets --envs=$ENV --kinds=$KIND --check=false \
       --collect_workers=$(nproc) --out=/tmp/ds > "$OUT/log_ds_$NAME.txt" 2>&1 \
       || { echo "dataset generation failed"; tail -20 "$OUT/log_ds_$NAME.txt"; exit 1; }
-    DS=$(ls /tmp/ds/${ENV}_${KIND}-v*.hdf5 | head -1)
   fi
 fi
 sha256sum "$DS" | tee -a "$LOG"
