@@ -30,9 +30,11 @@ def _stepper_impl(env, qpos, qvel, warm, steps, action):
     return env.step(env.reset_to(qpos, qvel, warm, steps), action)
 
 
-# O0: a third less compile time on CPU for ~3x slower steps; the right trade at T=100 steps.
-_O0 = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
-_stepper_jit = jax.jit(jax.vmap(_stepper_impl, in_axes=(None, 0, 0, 0, 0, 0)), compiler_options=_O0)
+# XLA's full optimisation, whatever the suite's XLA_FLAGS say (conftest.py): the stepper runs 2 x T steps per
+# env (v4 and v5), where level 0 saves ~8 s of compile but costs ~20 s of steps (walker2d: 24 s + 0.12 s a
+# step at level 0, 33 s + 0.024 s a step at level 3, on the 2-core CPU).
+_FULL_OPT = {"xla_backend_optimization_level": 3}
+_stepper_jit = jax.jit(jax.vmap(_stepper_impl, in_axes=(None, 0, 0, 0, 0, 0)), compiler_options=_FULL_OPT)
 
 
 def _stepper(env, *args):

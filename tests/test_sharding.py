@@ -40,7 +40,8 @@ SCRIPT = textwrap.dedent("""
 
 def test_sharded_seeds_equal_unsharded(tmp_path):
     path = write_tiny_hopper(tmp_path / "hopper_medium-v2.hdf5")
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip())
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     proc = subprocess.run([sys.executable, "-c", SCRIPT, str(path), str(tmp_path)], env=env, cwd=root,
                           capture_output=True, text=True, timeout=600)
