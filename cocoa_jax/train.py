@@ -27,6 +27,7 @@ import json
 import logging
 import math
 import pathlib
+import shutil
 import time
 from typing import Any, Callable
 
@@ -37,7 +38,7 @@ import numpy as np
 from cocoa_jax import algos, data as data_lib
 from cocoa_jax.cocoa.anchors import precompute_dataset_anchors
 from cocoa_jax.cocoa.anchor_seeker import SeekerConfig
-from cocoa_jax.cocoa.pipeline import CocoaPipelineConfig, fit_cocoa
+from cocoa_jax.cocoa.pipeline import ENSEMBLE_STAGES, CocoaPipelineConfig, FitInterrupted, fit_cocoa
 from cocoa_jax.sharding import seed_sharding
 from cocoa_jax.run_io import (CheckpointStore, RunLogger, atomic_write_json, config_diff, jsonable,
                               plot_learning_curves)
@@ -286,6 +287,12 @@ def _resolve_eval_group(cfg: TrainConfig, workdir: pathlib.Path, actor_bytes: Ca
 RESUME_FREE_FIELDS = ("checkpoint_every", "shard_seeds", "cocoa_models_from")  # models: saved at the start
 
 
+# Named checkpoints of a run besides its steps: the frozen COCOA models, and the ensembles finished on
+# the way to them (kept only until the models are saved).
+COCOA_STAGE_PREFIX = "cocoa_stage_"
+NAMED_CHECKPOINTS = ("cocoa_models",) + tuple(COCOA_STAGE_PREFIX + stage for stage in ENSEMBLE_STAGES)
+
+
 def _check_resume_config(cfg: TrainConfig, workdir: pathlib.Path, store: CheckpointStore, data_sha256: str) -> None:
     """Refuse to resume ``workdir`` under another config or other data (before orbax meets mismatched shapes).
 
@@ -293,7 +300,7 @@ def _check_resume_config(cfg: TrainConfig, workdir: pathlib.Path, store: Checkpo
     the first epoch are guarded."""
     config_path = workdir / "config.json"
     current = jsonable(cfg)
-    started = store.latest_step() is not None or (store.directory / "cocoa_models").exists()
+    started = store.latest_step() is not None or any((store.directory / name).exists() for name in NAMED_CHECKPOINTS)
     if not started:
         atomic_write_json(config_path, {"train": current})
         return
@@ -359,7 +366,15 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     cocoa_state, cocoa_info = None, {}
     if cfg.cocoa:
         t0 = time.perf_counter()
-        cocoa_state, cocoa_info = _cocoa_models(cfg, raw, cocoa_keys, store, progress)
+        # Within a time budget, an ensemble is not started unless one as long as the longest so far still fits.
+        def stop_before(stage, longest_stage_s):
+            return time_budget_s is not None and time.perf_counter() - t_call + longest_stage_s > time_budget_s
+        try:
+            cocoa_state, cocoa_info = _cocoa_models(cfg, raw, cocoa_keys, store, progress, stop_before)
+        except FitInterrupted as e:
+            log.info("time budget of %.0f s: stopping before the %s ensemble (the finished ones are saved)",
+                     time_budget_s, e.stage)
+            return {"complete": False, "epoch": 0, "workdir": str(workdir), "stopped_before": f"{e.stage} ensemble"}
         cocoa_state = placement.seeds(cocoa_state)
         timings["cocoa_fit_s"] = time.perf_counter() - t0
 
@@ -536,8 +551,31 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     return summary
 
 
-def _cocoa_models(cfg: TrainConfig, raw, key, store: CheckpointStore, progress: bool):
-    """Fit (or restore) the frozen COCOA models; they are saved once so a resumed run skips this."""
+class _StageCheckpoints:
+    """``fit_cocoa``'s StageCache in the run's checkpoint directory (guarded by the run's config.json)."""
+
+    def __init__(self, store: CheckpointStore):
+        self.store = store
+
+    def load(self, stage, template):
+        return self.store.restore_named(COCOA_STAGE_PREFIX + stage, template)
+
+    def save(self, stage, model, info):
+        self.store.save_named(COCOA_STAGE_PREFIX + stage, model, info)
+
+    def clear(self):
+        for stage in ENSEMBLE_STAGES:
+            shutil.rmtree(self.store.directory / (COCOA_STAGE_PREFIX + stage), ignore_errors=True)
+
+
+def _cocoa_models(cfg: TrainConfig, raw, key, store: CheckpointStore, progress: bool,
+                  stop_before: Callable[[str, float], bool] | None = None):
+    """Fit (or restore) the frozen COCOA models; they are saved once so a resumed run skips this.
+
+    On the way, each finished ensemble is saved as a stage checkpoint, so a run killed (or stopped by
+    ``stop_before``) during the fit resumes after its last finished ensemble. Once the models are
+    saved, the stage checkpoints go: the forward ensemble is in the models, and the reverse ensemble
+    is only needed to make the seeker (keeping it would double what a run carries between machines)."""
     stored = data_lib.qlearning_dataset(raw, "stored_next")
     arrays = {"observations": stored.observations, "actions": stored.actions,
               "next_observations": stored.next_observations, "rewards": stored.rewards}
@@ -547,11 +585,15 @@ def _cocoa_models(cfg: TrainConfig, raw, key, store: CheckpointStore, progress: 
     fingerprint = _data_fingerprint(arrays)
     if cfg.cocoa_models_from is not None:
         cocoa_state, info = _reuse_cocoa_models(cfg, stored, fingerprint)
-    else:
-        cocoa_state, info = fit_cocoa(arrays, key, cfg.num_seeds, cfg.cocoa_pipeline, progress=progress)
-        info = {**info, "data_sha256": fingerprint, "global_seeds": list(range(cfg.first_seed,
-                                                                               cfg.first_seed + cfg.num_seeds))}
+        store.save_named("cocoa_models", cocoa_state, info)
+        return cocoa_state, info
+    stages = _StageCheckpoints(store)
+    cocoa_state, info = fit_cocoa(arrays, key, cfg.num_seeds, cfg.cocoa_pipeline, progress=progress,
+                                  cache=stages, stop_before=stop_before)
+    info = {**info, "data_sha256": fingerprint,
+            "global_seeds": list(range(cfg.first_seed, cfg.first_seed + cfg.num_seeds))}
     store.save_named("cocoa_models", cocoa_state, info)
+    stages.clear()
     return cocoa_state, info
 
 

@@ -115,7 +115,9 @@ def main(argv):
     except DatasetError as e:  # a bad or mismatched dataset: the message names file, key and expectation
         raise SystemExit(f"error: {e}") from None
     if not summary["complete"]:
-        print(f"stopped at epoch {summary['epoch']}; rerun the same command to resume")
+        where = summary.get("stopped_before", f"epoch {summary['epoch']}")
+        print(f"stopped {'before the' if 'stopped_before' in summary else 'at'} {where}; "
+              f"rerun the same command to resume")
         return
     print(format_summary(summary))
 

@@ -230,7 +230,7 @@ def test_scan_mean_metrics_equals_the_mean_of_the_stacked_metrics():
     assert mean["pair"].shape == (2,) and mean["odd"].dtype == np.float32
 
 
-def test_cocoa_run_seed_alone_equals_the_vmapped_run(hopper_file, tmp_path):
+def test_cocoa_run_seed_alone_equals_the_vmapped_run(hopper_file, tmp_path, monkeypatch):
     # +COCOA end to end through train(): seed 1 rerun alone (num_seeds=1, first_seed=1) fits the same frozen
     # models, trains to the same state and scores the same evaluation episodes as beside seed 0.
     from cocoa_jax.cocoa.anchor_seeker import SeekerConfig
@@ -241,9 +241,30 @@ def test_cocoa_run_seed_alone_equals_the_vmapped_run(hopper_file, tmp_path):
     net = NetConfig(cocoa=True, hidden_dims=(8,), tr_hidden_dims=(8,), embedding_dim=2)
     kw = dict(algo="bc", cocoa=True, epochs=2, eval_every=1, last_k=1, algo_overrides=(("net", net),),
               cocoa_pipeline=pipeline)
-    # The 2-seed run is killed after epoch 1 and resumed: its step checkpoints hold the training state
-    # without the frozen models, which are saved once apart and restored from there.
+    # Out of time before the first ensemble: the run stops, resumable, and says where.
+    part = train(_cfg(hopper_file, **kw), tmp_path / "budget", progress=False, time_budget_s=0.0)
+    assert part == {"complete": False, "epoch": 0, "workdir": str(tmp_path / "budget"),
+                    "stopped_before": "forward ensemble"}
+    # The 2-seed run is killed while it fits the reverse ensemble, and resumes from its saved forward one.
+    from cocoa_jax import dynamics
+    real, trained = dynamics.train_ensemble, []
+    def killed_in_reverse(config, *a, **k):
+        trained.append("forward" if config.with_reward else "reverse")
+        if trained == ["forward", "reverse"]:
+            raise KeyboardInterrupt
+        return real(config, *a, **k)
+    monkeypatch.setattr(dynamics, "train_ensemble", killed_in_reverse)
+    with pytest.raises(KeyboardInterrupt):
+        train(_cfg(hopper_file, checkpoint_every=1, **kw), tmp_path / "both", progress=False)
+    ckpts = tmp_path / "both" / "checkpoints"
+    assert sorted(p.name for p in ckpts.iterdir()) == ["cocoa_stage_forward", "steps"]
+    with pytest.raises(ValueError, match="started with another TrainConfig"):  # the stage belongs to this config
+        train(_cfg(hopper_file, checkpoint_every=1, **{**kw, "epochs": 3}), tmp_path / "both", progress=False)
+    # Then it is killed after epoch 1 and resumed: its step checkpoints hold the training state without
+    # the frozen models, which are saved once apart and restored from there.
     train(_cfg(hopper_file, checkpoint_every=1, **kw), tmp_path / "both", progress=False, stop_after=1)
+    assert trained == ["forward", "reverse", "reverse"]
+    assert not list(ckpts.glob("cocoa_stage_*"))  # gone once the models are saved
     steps = tmp_path / "both" / "checkpoints" / "steps"
     with ocp.StandardCheckpointer() as ckptr:
         saved = ckptr.metadata(steps / "1" / "tree").item_metadata.tree["states"]

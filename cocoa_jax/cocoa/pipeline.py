@@ -6,6 +6,10 @@
 (cocoa_reference.md §1, stages A and B.) Each stage trains S independent models in one compiled
 program; seed i's models depend only on seed i's key. The result is what the +COCOA algorithms
 close over: the frozen seeker params and forward ensemble of each seed.
+
+The two ensembles take most of the time (on 1M rows and 4 seeds, ~130 s and ~210 s of ~370 s on an
+H100), so each is saved to an optional ``StageCache`` once trained: a run killed later resumes from
+the finished ensembles and gets the same models. The rollouts and the seeker (~30 s) are redone.
 """
 
 from __future__ import annotations
@@ -13,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from typing import Any
+from typing import Any, Callable, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -56,12 +60,40 @@ class CocoaPipelineConfig:
                     max_epochs=self.dynamics_max_epochs)
 
 
+ENSEMBLE_STAGES = ("forward", "reverse")
+
+
+class StageCache(Protocol):
+    """Where ``fit_cocoa`` keeps finished ensembles: ``load`` returns ``(model, info)`` or None."""
+
+    def load(self, stage: str, template: Any) -> tuple[Any, dict] | None: ...
+
+    def save(self, stage: str, model: Any, info: dict) -> None: ...
+
+
+class FitInterrupted(Exception):
+    """``fit_cocoa`` stopped before an ensemble stage because ``stop_before`` said so; the stages
+    finished before it are in the cache."""
+
+    def __init__(self, stage: str):
+        super().__init__(f"COCOA fitting stopped before the {stage} ensemble")
+        self.stage = stage
+
+
+def _ensemble_template(config: dynamics.EnsembleConfig, num_seeds: int):
+    """Shapes of ``num_seeds`` stacked ensembles, as ``train_ensemble`` returns them (to restore one)."""
+    return jax.eval_shape(jax.vmap(lambda k: dynamics.init_model(k, config)),
+                          jax.random.split(jax.random.key(0), num_seeds))
+
+
 def fit_cocoa(
     data: dict[str, np.ndarray],
     key: jax.Array,
     num_seeds: int,
     cfg: CocoaPipelineConfig = CocoaPipelineConfig(),
     progress: bool = False,
+    cache: StageCache | None = None,
+    stop_before: Callable[[str, float], bool] | None = None,
 ) -> tuple[CocoaState, dict[str, Any]]:
     """Train forward + reverse ensembles and the anchor seeker for ``num_seeds`` seeds.
 
@@ -71,6 +103,10 @@ def fit_cocoa(
       key: one key (stage keys are split from it, then per-seed keys inside each stage), or ``[S]`` keys,
         one per seed: seed i's stage keys then come from key i alone, so its models do not depend on S
         (the trainer passes keys derived from each seed's global index).
+      cache: finished ensembles are saved here and taken from here instead of being trained again (the
+        caller makes sure the cache belongs to the same data, config and keys).
+      stop_before: ``(stage, longest_stage_s) -> bool``, asked before an ensemble that is not cached, with
+        the longest ensemble stage so far (0 before the first); True raises ``FitInterrupted``.
 
     Returns:
       ``(CocoaState with a leading [S] axis, info)``; info has per-stage timings and the dynamics'
@@ -86,16 +122,26 @@ def fit_cocoa(
         roll_keys = jax.random.split(k_roll, num_seeds)
     info: dict[str, Any] = {}
 
-    t0 = time.perf_counter()
-    forward, f_info = dynamics.train_ensemble(cfg.forward_config(obs_dim, act_dim), data, k_fwd,
-                                              num_seeds=num_seeds, progress=progress, desc="forward dynamics")
-    info["forward"] = {"epochs": f_info["epochs"].tolist(), "holdout_mse": f_info["holdout_mse"].tolist(),
-                       "seconds": time.perf_counter() - t0}
-    t0 = time.perf_counter()
-    reverse, r_info = dynamics.train_ensemble(cfg.reverse_config(obs_dim, act_dim), data, k_rev,
-                                              num_seeds=num_seeds, progress=progress, desc="reverse dynamics")
-    info["reverse"] = {"epochs": r_info["epochs"].tolist(), "holdout_mse": r_info["holdout_mse"].tolist(),
-                       "seconds": time.perf_counter() - t0}
+    def ensemble(stage: str, config: dynamics.EnsembleConfig, k: jax.Array):
+        hit = cache.load(stage, _ensemble_template(config, num_seeds)) if cache is not None else None
+        if hit is not None:
+            log.info("%s ensemble restored from its stage checkpoint", stage)
+            model, stage_info = hit
+            return model, {**stage_info, "restored": True}
+        longest = max((info[done]["seconds"] for done in ENSEMBLE_STAGES if done in info), default=0.0)
+        if stop_before is not None and stop_before(stage, longest):
+            raise FitInterrupted(stage)
+        t0 = time.perf_counter()
+        model, e_info = dynamics.train_ensemble(config, data, k, num_seeds=num_seeds, progress=progress,
+                                                desc=f"{stage} dynamics")
+        stage_info = {"epochs": e_info["epochs"].tolist(), "holdout_mse": e_info["holdout_mse"].tolist(),
+                      "seconds": time.perf_counter() - t0}
+        if cache is not None:
+            cache.save(stage, model, stage_info)
+        return model, stage_info
+
+    forward, info["forward"] = ensemble("forward", cfg.forward_config(obs_dim, act_dim), k_fwd)
+    reverse, info["reverse"] = ensemble("reverse", cfg.reverse_config(obs_dim, act_dim), k_rev)
 
     t0 = time.perf_counter()
     next_obs = jnp.asarray(data["next_observations"], jnp.float32)
