@@ -296,13 +296,14 @@ NAMED_CHECKPOINTS = ("cocoa_models",) + tuple(COCOA_STAGE_PREFIX + stage for sta
 def _check_resume_config(cfg: TrainConfig, workdir: pathlib.Path, store: CheckpointStore, data_sha256: str) -> None:
     """Refuse to resume ``workdir`` under another config or other data (before orbax meets mismatched shapes).
 
-    A fresh run writes its TrainConfig to config.json at once, so even the COCOA models saved before
-    the first epoch are guarded."""
+    A fresh run writes its TrainConfig and its data's sha256 to config.json at once, so even the COCOA
+    models and ensembles saved before the first epoch are guarded."""
     config_path = workdir / "config.json"
     current = jsonable(cfg)
     started = store.latest_step() is not None or any((store.directory / name).exists() for name in NAMED_CHECKPOINTS)
     if not started:
-        atomic_write_json(config_path, {"train": current})
+        # The data's sha256 too: a run stopped during its COCOA fit has saved ensembles of these data.
+        atomic_write_json(config_path, {"train": current, "data": {"sha256": data_sha256}})
         return
     if not config_path.exists():
         raise ValueError(f"{config_path}: missing, but {store.directory} holds checkpoints; cannot tell "

@@ -246,6 +246,8 @@ def test_cocoa_run_seed_alone_equals_the_vmapped_run(hopper_file, tmp_path, monk
     assert part == {"complete": False, "epoch": 0, "workdir": str(tmp_path / "budget"),
                     "stopped_before": "forward ensemble"}
     # The 2-seed run is killed while it fits the reverse ensemble, and resumes from its saved forward one.
+    (tmp_path / "data").mkdir()
+    local = write_tiny_hopper(tmp_path / "data" / "hopper_medium-v2.hdf5")  # a copy this test may change
     from cocoa_jax import dynamics
     real, trained = dynamics.train_ensemble, []
     def killed_in_reverse(config, *a, **k):
@@ -255,21 +257,26 @@ def test_cocoa_run_seed_alone_equals_the_vmapped_run(hopper_file, tmp_path, monk
         return real(config, *a, **k)
     monkeypatch.setattr(dynamics, "train_ensemble", killed_in_reverse)
     with pytest.raises(KeyboardInterrupt):
-        train(_cfg(hopper_file, checkpoint_every=1, **kw), tmp_path / "both", progress=False)
+        train(_cfg(local, checkpoint_every=1, **kw), tmp_path / "both", progress=False)
     ckpts = tmp_path / "both" / "checkpoints"
     assert sorted(p.name for p in ckpts.iterdir()) == ["cocoa_stage_forward", "steps"]
-    with pytest.raises(ValueError, match="started with another TrainConfig"):  # the stage belongs to this config
-        train(_cfg(hopper_file, checkpoint_every=1, **{**kw, "epochs": 3}), tmp_path / "both", progress=False)
+    # The saved ensemble belongs to this config and these data: others are refused.
+    with pytest.raises(ValueError, match="started with another TrainConfig"):
+        train(_cfg(local, checkpoint_every=1, **{**kw, "epochs": 3}), tmp_path / "both", progress=False)
+    write_tiny_hopper(local, reward_shift=1.0)
+    with pytest.raises(ValueError, match="are not the ones the run in"):
+        train(_cfg(local, checkpoint_every=1, **kw), tmp_path / "both", progress=False)
+    write_tiny_hopper(local)
     # Then it is killed after epoch 1 and resumed: its step checkpoints hold the training state without
     # the frozen models, which are saved once apart and restored from there.
-    train(_cfg(hopper_file, checkpoint_every=1, **kw), tmp_path / "both", progress=False, stop_after=1)
+    train(_cfg(local, checkpoint_every=1, **kw), tmp_path / "both", progress=False, stop_after=1)
     assert trained == ["forward", "reverse", "reverse"]
     assert not list(ckpts.glob("cocoa_stage_*"))  # gone once the models are saved
     steps = tmp_path / "both" / "checkpoints" / "steps"
     with ocp.StandardCheckpointer() as ckptr:
         saved = ckptr.metadata(steps / "1" / "tree").item_metadata.tree["states"]
     assert saved["cocoa"] is None and {"actor", "step"} <= set(saved), saved["cocoa"]
-    both = train(_cfg(hopper_file, checkpoint_every=1, **kw), tmp_path / "both", progress=False)
+    both = train(_cfg(local, checkpoint_every=1, **kw), tmp_path / "both", progress=False)
     alone = train(_cfg(hopper_file, num_seeds=1, first_seed=1, **kw), tmp_path / "alone", progress=False)
     models = {}
     for name, n in (("both", 2), ("alone", 1)):
