@@ -9,7 +9,8 @@
 # 2. Restores /tmp/runs/NAME from runs_carry/NAME.tgz.part* when this machine does not have it, and
 #    unpacks any runs_carry/*.tgz (e.g. another run's COCOA models, for --cocoa_models_from).
 # 3. Trains with --time_budget_s so that the leg ends SECONDS after this script started, with a margin
-#    for the final evaluation, the save and the packing.
+#    for the final evaluation, the save and the packing; a training that overruns anyway is killed 15 s
+#    before the end, and what it saved is packed.
 # 4. Ships the run to $OUT: if complete, NAME_small.tgz (logs, summary, plot; no checkpoints) and
 #    NAME_models.tgz (its fitted COCOA models, if any); otherwise NAME.tgz.partNN, 15 MiB pieces of
 #    the run with only its newest step checkpoint. Copy those into runs_carry/ for the next leg.
@@ -42,8 +43,13 @@ fi
 BUDGET=$(( SECONDS_TOTAL - ($(date +%s) - T0) - MARGIN ))
 echo "leg $NAME: training budget ${BUDGET} s on $(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null || echo cpu)" | tee -a "$LOG"
 if [ $BUDGET -gt 30 ]; then
-  python3 -m experiments.train --task=$TASK --workdir=/tmp/runs/$NAME --dataset="$DS" \
-    --time_budget_s=$BUDGET "$@" >> "$LOG" 2>&1
+  # The budget stops training cleanly; the hard limit is for a stage that overruns it (a COCOA ensemble
+  # longer than the one before it), so that the leg still packs what was saved before the kill.
+  HARD=$(( SECONDS_TOTAL - ($(date +%s) - T0) - 15 ))
+  timeout --signal=TERM $HARD python3 -m experiments.train --task=$TASK --workdir=/tmp/runs/$NAME \
+    --dataset="$DS" --time_budget_s=$BUDGET "$@" >> "$LOG" 2>&1
+  rc=$?
+  [ $rc -eq 124 ] && echo "leg $NAME: training killed at the hard limit of ${HARD} s; packing what was saved" | tee -a "$LOG"
 fi
 tail -15 "$LOG"
 cd /tmp/runs
@@ -57,6 +63,7 @@ else
   LAST=$(echo "$STEPS" | tail -1)
   EXCLUDE=()
   for s in $STEPS; do [ "$s" != "$LAST" ] && EXCLUDE+=(--exclude=$NAME/checkpoints/steps/$s); done
-  tar czf - "${EXCLUDE[@]}" $NAME | split -b 15M -d - "$OUT/$NAME.tgz.part"
+  # (orbax writes into *.orbax-checkpoint-tmp* and renames when done: a killed save leaves only that)
+  tar czf - "${EXCLUDE[@]}" --exclude='*.orbax-checkpoint-tmp*' $NAME | split -b 15M -d - "$OUT/$NAME.tgz.part"
 fi
 ls -la "$OUT"
