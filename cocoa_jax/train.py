@@ -335,6 +335,10 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     come on top of the budget.
     """
     t_call = time.perf_counter()
+
+    def past_budget(next_s):
+        """Whether work taking ``next_s`` seconds, started now, would end past the time budget."""
+        return time_budget_s is not None and time.perf_counter() - t_call + next_s > time_budget_s
     workdir = pathlib.Path(workdir).expanduser()
     workdir.mkdir(parents=True, exist_ok=True)
     task = data_lib.parse_task(cfg.task)
@@ -368,10 +372,9 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     if cfg.cocoa:
         t0 = time.perf_counter()
         # Within a time budget, an ensemble is not started unless one as long as the longest so far still fits.
-        def stop_before(stage, longest_stage_s):
-            return time_budget_s is not None and time.perf_counter() - t_call + longest_stage_s > time_budget_s
         try:
-            cocoa_state, cocoa_info = _cocoa_models(cfg, raw, cocoa_keys, store, progress, stop_before)
+            cocoa_state, cocoa_info = _cocoa_models(cfg, raw, cocoa_keys, store, progress,
+                                                    lambda stage, longest_stage_s: past_budget(longest_stage_s))
         except FitInterrupted as e:
             log.info("time budget of %.0f s: stopping before the %s ensemble (the finished ones are saved)",
                      time_budget_s, e.stage)
@@ -470,9 +473,7 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
         held.clear()
 
     def out_of_time(epoch):
-        if time_budget_s is None or epoch >= end_epoch:
-            return False
-        return time.perf_counter() - t_call + slowest_epoch_s > time_budget_s
+        return epoch < end_epoch and past_budget(slowest_epoch_s)
 
     try:
         for epoch in range(start_epoch + 1, end_epoch + 1):
@@ -584,17 +585,16 @@ def _cocoa_models(cfg: TrainConfig, raw, key, store: CheckpointStore, progress: 
     if cached is not None:
         return cached
     fingerprint = _data_fingerprint(arrays)
+    stages = _StageCheckpoints(store)
     if cfg.cocoa_models_from is not None:
         cocoa_state, info = _reuse_cocoa_models(cfg, stored, fingerprint)
-        store.save_named("cocoa_models", cocoa_state, info)
-        return cocoa_state, info
-    stages = _StageCheckpoints(store)
-    cocoa_state, info = fit_cocoa(arrays, key, cfg.num_seeds, cfg.cocoa_pipeline, progress=progress,
-                                  cache=stages, stop_before=stop_before)
-    info = {**info, "data_sha256": fingerprint,
-            "global_seeds": list(range(cfg.first_seed, cfg.first_seed + cfg.num_seeds))}
+    else:
+        cocoa_state, info = fit_cocoa(arrays, key, cfg.num_seeds, cfg.cocoa_pipeline, progress=progress,
+                                      cache=stages, stop_before=stop_before)
+        info = {**info, "data_sha256": fingerprint, "global_seeds": list(range(cfg.first_seed,
+                                                                               cfg.first_seed + cfg.num_seeds))}
     store.save_named("cocoa_models", cocoa_state, info)
-    stages.clear()
+    stages.clear()  # also those of a fit begun before the run was resumed with --cocoa_models_from
     return cocoa_state, info
 
 

@@ -115,9 +115,9 @@ def main(argv):
     except DatasetError as e:  # a bad or mismatched dataset: the message names file, key and expectation
         raise SystemExit(f"error: {e}") from None
     if not summary["complete"]:
-        where = summary.get("stopped_before", f"epoch {summary['epoch']}")
-        print(f"stopped {'before the' if 'stopped_before' in summary else 'at'} {where}; "
-              f"rerun the same command to resume")
+        where = (f"before the {summary['stopped_before']}" if "stopped_before" in summary
+                 else f"at epoch {summary['epoch']}")
+        print(f"stopped {where}; rerun the same command to resume")
         return
     print(format_summary(summary))
 
