@@ -38,7 +38,8 @@ import numpy as np
 from cocoa_jax import algos, data as data_lib
 from cocoa_jax.cocoa.anchors import precompute_dataset_anchors
 from cocoa_jax.cocoa.anchor_seeker import SeekerConfig
-from cocoa_jax.cocoa.pipeline import ENSEMBLE_STAGES, CocoaPipelineConfig, FitInterrupted, fit_cocoa
+from cocoa_jax.cocoa.pipeline import (ENSEMBLE_STAGES, CocoaPipelineConfig, FitInterrupted, cocoa_state_template,
+                                      fit_cocoa)
 from cocoa_jax.sharding import seed_sharding
 from cocoa_jax.run_io import (CheckpointStore, RunLogger, atomic_write_json, config_diff, jsonable,
                               plot_learning_curves)
@@ -581,7 +582,8 @@ def _cocoa_models(cfg: TrainConfig, raw, key, store: CheckpointStore, progress: 
     stored = data_lib.qlearning_dataset(raw, "stored_next")
     arrays = {"observations": stored.observations, "actions": stored.actions,
               "next_observations": stored.next_observations, "rewards": stored.rewards}
-    cached = store.restore_named("cocoa_models", _cocoa_template(cfg, stored))
+    cached = store.restore_named("cocoa_models", cocoa_state_template(
+        cfg.cocoa_pipeline, stored.observations.shape[1], stored.actions.shape[1], cfg.num_seeds))
     if cached is not None:
         return cached
     fingerprint = _data_fingerprint(arrays)
@@ -628,7 +630,8 @@ def _reuse_cocoa_models(cfg: TrainConfig, stored: data_lib.Transitions, fingerpr
     missing = sorted(set(wanted) - set(src_seeds))
     if missing:
         raise ValueError(f"{where}: holds the models of seeds {src_seeds}, not of {missing}")
-    template = _cocoa_template(dataclasses.replace(cfg, num_seeds=len(src_seeds)), stored)
+    template = cocoa_state_template(cfg.cocoa_pipeline, stored.observations.shape[1], stored.actions.shape[1],
+                                    len(src_seeds))
     try:
         tree, info = src_store.restore_named("cocoa_models", template)
     except (ValueError, KeyError) as e:  # other observation/action widths: other data
@@ -642,21 +645,6 @@ def _reuse_cocoa_models(cfg: TrainConfig, stored: data_lib.Transitions, fingerpr
     tree = jax.tree.map(lambda x: x[idx], tree)
     log.info("COCOA models of seeds %s reused from %s", wanted, src)
     return tree, {**info, "global_seeds": wanted, "reused_from": str(src)}
-
-
-def _cocoa_template(cfg: TrainConfig, t: data_lib.Transitions):
-    """Shapes of the [S]-stacked CocoaState that ``fit_cocoa`` returns (to restore it)."""
-    from cocoa_jax import dynamics
-    from cocoa_jax.cocoa.anchors import CocoaState
-
-    obs_dim, act_dim = t.observations.shape[1], t.actions.shape[1]
-    fcfg = cfg.cocoa_pipeline.forward_config(obs_dim, act_dim)
-    seeker = cfg.cocoa_pipeline.seeker.network(act_dim)
-
-    def one(k):
-        return CocoaState(seeker.init(k, jnp.zeros((1, obs_dim))), dynamics.init_model(k, fcfg))
-
-    return jax.eval_shape(jax.vmap(one), jax.random.split(jax.random.key(0), cfg.num_seeds))
 
 
 def _actor_bytes(cfg: TrainConfig, obs_dim: int, act_dim: int, algo_cfg: algos.AlgoConfig) -> int:

@@ -2,7 +2,6 @@
 
 import dataclasses
 import json
-import types
 
 import jax
 import jax.numpy as jnp
@@ -11,9 +10,10 @@ import orbax.checkpoint as ocp
 import pytest
 
 from cocoa_jax import algos, data
+from cocoa_jax.cocoa.pipeline import cocoa_state_template
 from cocoa_jax.networks import NetConfig
 from cocoa_jax.run_io import CheckpointStore
-from cocoa_jax.train import TrainConfig, _cocoa_template, scan_mean_metrics, train
+from cocoa_jax.train import TrainConfig, scan_mean_metrics, train
 
 TINY_IQL = (("net", NetConfig(hidden_dims=(16, 16), init="orthogonal")),)
 TINY_BC = (("net", NetConfig(hidden_dims=(16, 16))),)
@@ -282,8 +282,7 @@ def test_cocoa_run_seed_alone_equals_the_vmapped_run(hopper_file, tmp_path, monk
     for name, n in (("both", 2), ("alone", 1)):
         record = json.loads((tmp_path / name / "config.json").read_text())
         assert record["cocoa"]["seeker"]["epochs"], record["cocoa"]  # the models were fitted in this run
-        shapes = types.SimpleNamespace(observations=np.zeros((1, 11)), actions=np.zeros((1, 3)))
-        template = _cocoa_template(_cfg(hopper_file, num_seeds=n, **kw), shapes)
+        template = cocoa_state_template(_cfg(hopper_file, **kw).cocoa_pipeline, 11, 3, n)
         models[name] = CheckpointStore(tmp_path / name / "checkpoints").restore_named("cocoa_models", template)[0]
     jax.tree.map(lambda x, y: np.testing.assert_allclose(x[1], y[0], rtol=1e-5, atol=1e-6),
                  models["both"], models["alone"])

@@ -86,6 +86,14 @@ def _ensemble_template(config: dynamics.EnsembleConfig, num_seeds: int):
                           jax.random.split(jax.random.key(0), num_seeds))
 
 
+def cocoa_state_template(cfg: CocoaPipelineConfig, obs_dim: int, act_dim: int, num_seeds: int) -> CocoaState:
+    """Shapes of the [S]-stacked CocoaState that ``fit_cocoa`` returns (to restore a saved one)."""
+    seeker = cfg.seeker.network(act_dim)
+    seekers = jax.eval_shape(jax.vmap(lambda k: seeker.init(k, jnp.zeros((1, obs_dim)))),
+                             jax.random.split(jax.random.key(0), num_seeds))
+    return CocoaState(seeker_params=seekers, model=_ensemble_template(cfg.forward_config(obs_dim, act_dim), num_seeds))
+
+
 def fit_cocoa(
     data: dict[str, np.ndarray],
     key: jax.Array,
