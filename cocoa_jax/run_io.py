@@ -111,9 +111,19 @@ def _refill_empty(template: Any, restored: Any) -> Any:
 
 
 def _abstract(template: Any) -> Any:
+    """The restore target: the template's shapes and dtypes, placed where the template is, or else on
+    this process's first device. Without a placement, orbax puts each array on the devices recorded
+    at save time, which fails on any other machine (a GPU run's checkpoint on a CPU, a run saved
+    across 4 devices on one); the trainer moves the restored state to its own placement."""
     import jax
 
-    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype), template)
+    here = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+
+    def leaf(x):
+        sharding = getattr(x, "sharding", None)
+        return jax.ShapeDtypeStruct(np.shape(x), x.dtype, sharding=here if sharding is None else sharding)
+
+    return jax.tree.map(leaf, template)
 
 
 def jsonable(x: Any) -> Any:

@@ -1,11 +1,17 @@
-"""Seed axis sharded over 4 (simulated CPU) devices gives the per-seed results of the unsharded run."""
+"""Seed axis sharded over 4 (simulated CPU) devices gives the per-seed results of the unsharded run,
+and its checkpoints restore in a process with one device."""
 
 import os
 import subprocess
 import sys
 import textwrap
 
-from tests.test_train import write_tiny_hopper
+import jax
+import numpy as np
+
+from cocoa_jax.networks import NetConfig
+from cocoa_jax.train import TrainConfig
+from tests.test_train import _final_states, write_tiny_hopper
 
 SCRIPT = textwrap.dedent("""
     import sys
@@ -46,3 +52,13 @@ def test_sharded_seeds_equal_unsharded(tmp_path):
     proc = subprocess.run([sys.executable, "-c", SCRIPT, str(path), str(tmp_path)], env=env, cwd=root,
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0 and "SHARDED_OK" in proc.stdout, proc.stdout[-3000:] + proc.stderr[-3000:]
+
+    # This process has one device, as has a CPU machine that picks up a run saved on GPUs: the
+    # checkpoint's recorded devices (cpu:0-3 here, cuda:0 there) must not be needed to restore it.
+    assert len(jax.devices()) == 1, jax.devices()
+    cfg = TrainConfig(algo="bc", task="hopper-medium-v2", num_seeds=4, epochs=2, steps_per_epoch=5,
+                      batch_size=16, last_k=1, algo_overrides=(("net", NetConfig(hidden_dims=(16, 16))),))
+    sharded, meta = _final_states(cfg, tmp_path / "shard1")
+    unsharded, _ = _final_states(cfg, tmp_path / "shard0")
+    assert meta["epoch"] == 2
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=2e-5, atol=1e-6), sharded, unsharded)
