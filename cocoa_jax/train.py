@@ -387,6 +387,8 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     states = placement.seeds(_init_fn(algo)(init_keys, cocoa_state))
     anchors = None
     if cfg.cocoa and cfg.precompute_anchors:
+        # Minutes on a small CPU for 1M rows (seconds on a GPU), before any resume or epoch shows.
+        log.info("precomputing the anchors of %d rows for %d seeds", device_data.observations.shape[0], cfg.num_seeds)
         anchors = jax.jit(jax.vmap(lambda s: precompute_dataset_anchors(
             algo.anchor_fn, s, device_data.observations, device_data.next_observations)))(cocoa_state)
     epoch_fn = make_epoch_fn(algo, cfg.steps_per_epoch, cfg.batch_size, anchors is not None)
