@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cocoa_jax import algos, data as data_lib
-from cocoa_jax.cocoa.anchors import precompute_dataset_anchors
+from cocoa_jax.cocoa.anchors import DatasetAnchors, seeds_dataset_anchors, seeds_dataset_anchors_calls
 from cocoa_jax.cocoa.anchor_seeker import SeekerConfig
 from cocoa_jax.cocoa.pipeline import (ENSEMBLE_STAGES, CocoaPipelineConfig, FitInterrupted, cocoa_state_template,
                                       fit_cocoa)
@@ -387,10 +387,8 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     states = placement.seeds(_init_fn(algo)(init_keys, cocoa_state))
     anchors = None
     if cfg.cocoa and cfg.precompute_anchors:
-        # Minutes on a small CPU for 1M rows (seconds on a GPU), before any resume or epoch shows.
         log.info("precomputing the anchors of %d rows for %d seeds", device_data.observations.shape[0], cfg.num_seeds)
-        anchors = jax.jit(jax.vmap(lambda s: precompute_dataset_anchors(
-            algo.anchor_fn, s, device_data.observations, device_data.next_observations)))(cocoa_state)
+        anchors = placement.seeds(_dataset_anchors(algo.anchor_fn, cocoa_state, device_data, progress))
     epoch_fn = make_epoch_fn(algo, cfg.steps_per_epoch, cfg.batch_size, anchors is not None)
 
     eval_backend = _eval_backend(cfg)
@@ -709,9 +707,20 @@ def _headline(metrics: dict) -> float:
     return float(np.mean(next(iter(metrics.values())))) if metrics else math.nan
 
 
-def _progress(enabled: bool, total: int, initial: int, desc: str):
+def _progress(enabled: bool, total: int, initial: int, desc: str, unit: str = "epoch"):
     if not enabled:
         return None
     from tqdm.auto import tqdm
 
-    return tqdm(total=total, initial=initial, desc=desc, unit="epoch", dynamic_ncols=True)
+    return tqdm(total=total, initial=initial, desc=desc, unit=unit, dynamic_ncols=True)
+
+
+def _dataset_anchors(anchor_fn, cocoa_state, data, progress: bool) -> DatasetAnchors:
+    """Every seed's anchors of the dataset, with a bar: minutes on a small CPU for 1M rows."""
+    n_calls = 2 * seeds_dataset_anchors_calls(data.observations.shape[0])
+    bar = _progress(progress, n_calls, 0, "anchors", unit="chunk")
+    anchors = seeds_dataset_anchors(anchor_fn, cocoa_state, data.observations, data.next_observations,
+                                    on_chunk=None if bar is None else lambda: bar.update(1))
+    if bar is not None:
+        bar.close()
+    return anchors

@@ -149,6 +149,14 @@ def test_cached_anchors_match_on_the_fly_real_module(small_models):
         A.CocoaState(sp_s, fwd_s))
     one = live(A.CocoaState(jax.tree.map(lambda x: x[1], sp_s), dyn.select_seed(fwd_s, 1)), nxt)
     np.testing.assert_allclose(caches.next_obs[1], one, rtol=1e-6, atol=1e-6)
+    # the trainer's host loop over 16-row chunks (53 rows: a padded last chunk) gives the same anchors
+    ticks = []
+    looped = A.seeds_dataset_anchors(anchor_fn, A.CocoaState(sp_s, fwd_s), obs, nxt, chunk_size=16,
+                                     on_chunk=lambda: ticks.append(1))
+    assert len(ticks) == 2 * A.seeds_dataset_anchors_calls(n, 16) == 8
+    assert looped.obs.shape == caches.obs.shape == (2, n, 3)
+    np.testing.assert_allclose(looped.obs, caches.obs, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(looped.next_obs, caches.next_obs, rtol=1e-6, atol=1e-6)
 
 
 def test_cached_anchors_exact_on_toy():

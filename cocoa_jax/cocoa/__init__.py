@@ -15,6 +15,7 @@ from cocoa_jax.cocoa.anchor_seeker import (
     train_anchor_seeker,
 )
 from cocoa_jax.cocoa.anchors import (
+    ANCHOR_CHUNK,
     AnchorConfig,
     CocoaState,
     DatasetAnchors,
@@ -26,6 +27,8 @@ from cocoa_jax.cocoa.anchors import (
     map_in_chunks,
     pairwise_deltas,
     precompute_dataset_anchors,
+    seeds_dataset_anchors,
+    seeds_dataset_anchors_calls,
     select_heuristic_anchor,
 )
 from cocoa_jax.cocoa.reverse_rollout import (

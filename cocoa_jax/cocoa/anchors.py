@@ -147,6 +147,9 @@ class DatasetAnchors:
         return self.obs[idx], self.next_obs[idx]
 
 
+ANCHOR_CHUNK = 65536  # dataset rows per anchor call: bounds peak memory of the [rows, members, ...] rollout
+
+
 def map_in_chunks(fn: Callable[[Array], Array], x: Array, chunk_size: int) -> Array:
     """``fn`` over row chunks of ``x`` (sequential ``lax.map``), bounding peak memory; rows are independent."""
     n = x.shape[0]
@@ -159,7 +162,7 @@ def map_in_chunks(fn: Callable[[Array], Array], x: Array, chunk_size: int) -> Ar
 
 
 def precompute_dataset_anchors(anchor_fn: Callable, state: CocoaState, obs: Array, next_obs: Array,
-                               chunk_size: int = 65536) -> DatasetAnchors:
+                               chunk_size: int = ANCHOR_CHUNK) -> DatasetAnchors:
     """Anchors of all dataset s and s' once per run (pure; vmap over a seed axis of ``state``).
 
     Only valid for ``mode='rollout'`` (deterministic anchors). Results agree with on-the-fly anchors up to
@@ -167,6 +170,38 @@ def precompute_dataset_anchors(anchor_fn: Callable, state: CocoaState, obs: Arra
     """
     f = lambda x: anchor_fn(state, x)
     return DatasetAnchors(map_in_chunks(f, obs, chunk_size), map_in_chunks(f, next_obs, chunk_size))
+
+
+def seeds_dataset_anchors_calls(n: int, chunk_size: int = ANCHOR_CHUNK) -> int:
+    """How many jitted calls :func:`seeds_dataset_anchors` makes for each of ``obs`` and ``next_obs``."""
+    return -(-n // max(1, min(chunk_size, n)))
+
+
+def seeds_dataset_anchors(anchor_fn: Callable, states: CocoaState, obs: Array, next_obs: Array,
+                          chunk_size: int = ANCHOR_CHUNK, on_chunk: Callable[[], None] | None = None
+                          ) -> DatasetAnchors:
+    """:func:`precompute_dataset_anchors` for a leading seed axis of ``states``, one jitted call per row chunk.
+
+    The host loop is there so that long precomputes (minutes on a small CPU for 1M rows) can report
+    progress: ``on_chunk()`` runs after each chunk is done. Same values as the vmapped single call, up to
+    float rounding of differently-fused kernels.
+    """
+    per_chunk = jax.jit(jax.vmap(anchor_fn, in_axes=(0, None)))
+    n = obs.shape[0]
+    c = max(1, min(chunk_size, n))
+    out = []
+    for rows in (obs, next_obs):
+        parts = []
+        for i in range(0, n, c):
+            x = rows[i:i + c]
+            if x.shape[0] < c:  # pad the last chunk to the compiled shape
+                x = jnp.concatenate([x, jnp.repeat(x[-1:], c - x.shape[0], 0)])
+            parts.append(per_chunk(states, x))
+            if on_chunk is not None:
+                jax.block_until_ready(parts[-1])
+                on_chunk()
+        out.append(jnp.concatenate(parts, axis=1)[:, :n])
+    return DatasetAnchors(*out)
 
 
 # --------------------------------------------------------------------------------------------------
