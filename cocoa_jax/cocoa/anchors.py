@@ -150,15 +150,24 @@ class DatasetAnchors:
 ANCHOR_CHUNK = 65536  # dataset rows per anchor call: bounds peak memory of the [rows, members, ...] rollout
 
 
-def map_in_chunks(fn: Callable[[Array], Array], x: Array, chunk_size: int) -> Array:
-    """``fn`` over row chunks of ``x`` (sequential ``lax.map``), bounding peak memory; rows are independent."""
+def _chunk_rows(n: int, chunk_size: int) -> int:
+    return max(1, min(chunk_size, n))
+
+
+def _row_chunks(x: Array, chunk_size: int) -> Array:
+    """``x`` as ``[n_chunks, c, ...]``, the last chunk padded with copies of the last row (rows are independent)."""
     n = x.shape[0]
-    c = max(1, min(chunk_size, n))
+    c = _chunk_rows(n, chunk_size)
     n_chunks = -(-n // c)
     pad = n_chunks * c - n
     xp = jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)]) if pad else x
-    out = jax.lax.map(fn, xp.reshape(n_chunks, c, *x.shape[1:]))
-    return out.reshape(n_chunks * c, *out.shape[2:])[:n]
+    return xp.reshape(n_chunks, c, *x.shape[1:])
+
+
+def map_in_chunks(fn: Callable[[Array], Array], x: Array, chunk_size: int) -> Array:
+    """``fn`` over row chunks of ``x`` (sequential ``lax.map``), bounding peak memory; rows are independent."""
+    out = jax.lax.map(fn, _row_chunks(x, chunk_size))
+    return out.reshape(-1, *out.shape[2:])[:x.shape[0]]
 
 
 def precompute_dataset_anchors(anchor_fn: Callable, state: CocoaState, obs: Array, next_obs: Array,
@@ -174,7 +183,7 @@ def precompute_dataset_anchors(anchor_fn: Callable, state: CocoaState, obs: Arra
 
 def seeds_dataset_anchors_calls(n: int, chunk_size: int = ANCHOR_CHUNK) -> int:
     """How many jitted calls :func:`seeds_dataset_anchors` makes for each of ``obs`` and ``next_obs``."""
-    return -(-n // max(1, min(chunk_size, n)))
+    return -(-n // _chunk_rows(n, chunk_size))
 
 
 def seeds_dataset_anchors(anchor_fn: Callable, states: CocoaState, obs: Array, next_obs: Array,
@@ -187,20 +196,15 @@ def seeds_dataset_anchors(anchor_fn: Callable, states: CocoaState, obs: Array, n
     float rounding of differently-fused kernels.
     """
     per_chunk = jax.jit(jax.vmap(anchor_fn, in_axes=(0, None)))
-    n = obs.shape[0]
-    c = max(1, min(chunk_size, n))
     out = []
     for rows in (obs, next_obs):
         parts = []
-        for i in range(0, n, c):
-            x = rows[i:i + c]
-            if x.shape[0] < c:  # pad the last chunk to the compiled shape
-                x = jnp.concatenate([x, jnp.repeat(x[-1:], c - x.shape[0], 0)])
+        for x in _row_chunks(rows, chunk_size):  # one compiled shape: the last chunk is padded
             parts.append(per_chunk(states, x))
             if on_chunk is not None:
                 jax.block_until_ready(parts[-1])
                 on_chunk()
-        out.append(jnp.concatenate(parts, axis=1)[:, :n])
+        out.append(jnp.concatenate(parts, axis=1)[:, :rows.shape[0]])
     return DatasetAnchors(*out)
 
 
