@@ -46,6 +46,20 @@ from cocoa_jax.run_io import (CheckpointStore, RunLogger, atomic_write_json, con
 
 log = logging.getLogger(__name__)
 
+# The seconds a run reports, each summed over the calls that made it (a run resumed in legs). A call
+# counts once it saves a step checkpoint: one that stops between COCOA ensembles does not (config.json's
+# "cocoa" record has each ensemble's own seconds).
+TIMING_KEYS = ("compile_s", "train_s", "eval_s", "cocoa_fit_s", "anchors_s")
+
+
+def summary_cost(cost: dict, this_call: dict[str, float], steps_per_epoch: int) -> dict[str, Any]:
+    """The summary's timing fields: the run's totals, this call's share, and updates/s per seed over
+    every timed (not compiling) epoch of every call."""
+    t = cost["timings"]
+    return {"timings": t, "timings_this_call": dict(this_call), "calls": cost["calls"],
+            "updates_per_s_per_seed": (steps_per_epoch * cost["train_epochs"] / t["train_s"]
+                                       if t["train_s"] > 0 else None)}
+
 
 EVAL_BACKENDS = ("auto", "mjx", "cpu")
 CPU_EVAL_GROUP = 10  # the automatic eval_group with the CPU evaluator, and its floor with MJX
@@ -344,7 +358,10 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     workdir.mkdir(parents=True, exist_ok=True)
     task = data_lib.parse_task(cfg.task)
     algo_cfg = cfg.algo_config()
-    timings: dict[str, float] = {"compile_s": 0.0, "train_s": 0.0, "eval_s": 0.0, "cocoa_fit_s": 0.0}
+    # This call's seconds; the run's totals over every call add the earlier calls' (saved in each step
+    # checkpoint's meta), so a run done in legs reports what it cost in all.
+    timings: dict[str, float] = dict.fromkeys(TIMING_KEYS, 0.0)
+    train_epochs = 0  # epochs timed into train_s (each call's first epoch compiles)
 
     raw, source = load_raw(cfg)
     log.info("data: %s", source)
@@ -388,7 +405,9 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     anchors = None
     if cfg.cocoa and cfg.precompute_anchors:
         log.info("precomputing the anchors of %d rows for %d seeds", device_data.observations.shape[0], cfg.num_seeds)
+        t0 = time.perf_counter()
         anchors = placement.seeds(_dataset_anchors(algo.anchor_fn, cocoa_state, device_data, progress))
+        timings["anchors_s"] = time.perf_counter() - t0
     epoch_fn = make_epoch_fn(algo, cfg.steps_per_epoch, cfg.batch_size, anchors is not None)
 
     eval_backend = _eval_backend(cfg)
@@ -403,6 +422,7 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     # Resume: the checkpoint holds states, snapshots, the pending learning-curve group and the epoch;
     # logs are cut back to the last row written (rows waiting for their group's scores are rewritten).
     start_epoch, history = 0, []
+    earlier = {"timings": dict.fromkeys(TIMING_KEYS, 0.0), "train_epochs": 0, "calls": 0}  # earlier calls' totals
     # Only the filled part of the two actor buffers is saved (the rest is zeros): for IQL+COCOA at 4
     # seeds, 14 MB of state plus ~1 MB per held snapshot instead of all 36, small enough to carry a run
     # between machines.
@@ -429,6 +449,8 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
         states = placement.seeds(tree["states"].replace(cocoa=states.cocoa))
         snapshots = jax.tree.map(refill, snapshots, tree["snapshots"])
         start_epoch, history = meta["epoch"], meta["history"]
+        if "cost" in meta:  # checkpoints written before the totals were kept lack them
+            earlier = meta["cost"]
         group.buffer = jax.tree.map(refill, group.buffer, tree["curve"])
         group.epochs = list(meta["pending_evals"])
         log.info("resumed from epoch %d", start_epoch)
@@ -460,10 +482,16 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     end_epoch = cfg.epochs if stop_after is None else min(cfg.epochs, start_epoch + stop_after)
     bar = _progress(progress, cfg.epochs, start_epoch, f"{cfg.algo}{'+cocoa' if cfg.cocoa else ''} {cfg.task}")
 
+    def run_cost():
+        """The run's totals so far: the earlier calls' and this one's."""
+        return {"timings": {k: earlier["timings"].get(k, 0.0) + timings[k] for k in TIMING_KEYS},
+                "train_epochs": earlier["train_epochs"] + train_epochs, "calls": earlier["calls"] + 1}
+
     def save(epoch):
         store.save(epoch, checkpoint_tree(states, snapshots, group.buffer, filled_snapshots(epoch),
                                           len(group.epochs)),
-                   {"epoch": epoch, "history": history, "pending_evals": group.epochs, "cocoa_models_apart": True})
+                   {"epoch": epoch, "history": history, "pending_evals": group.epochs, "cocoa_models_apart": True,
+                    "cost": run_cost()})
 
     slowest_epoch_s = 0.0  # compile excluded
 
@@ -483,6 +511,7 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
             metrics = jax.device_get(metrics)
             dt = time.perf_counter() - t0
             timings["compile_s" if epoch == start_epoch + 1 else "train_s"] += dt
+            train_epochs += epoch > start_epoch + 1
 
             slot = epoch - (cfg.epochs - last_k) - 1  # position in the last-k window, if inside it
             if slot >= 0:
@@ -544,9 +573,7 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
         "last_k_score_per_epoch": last_scores.mean(axis=2).tolist(),  # [K, S]
         "best_score_per_seed": best_per_seed.tolist(), "best_score_mean": float(best_per_seed.mean()),
         "best_score_std": float(best_per_seed.std()),
-        "data": data_info, "timings": timings,
-        "updates_per_s_per_seed": (cfg.steps_per_epoch * max(0, end_epoch - start_epoch - 1) / timings["train_s"]
-                                   if timings["train_s"] > 0 else None),
+        "data": data_info, **summary_cost(run_cost(), timings, cfg.steps_per_epoch),
         "workdir": str(workdir),
     }
     atomic_write_json(workdir / "summary.json", summary)

@@ -130,8 +130,11 @@ def format_summary(summary: dict) -> str:
     if "best_score_mean" in summary:  # summaries written before it existed lack it
         lines.append(f"  best over evaluations (CORL's 'best'): {summary['best_score_mean']:.1f} ± "
                      f"{summary['best_score_std']:.1f}")
-    t = summary["timings"]
-    lines.append(f"  time: compile {t['compile_s']:.0f} s, train {t['train_s']:.0f} s, eval {t['eval_s']:.0f} s, "
+    t, calls = summary["timings"], summary.get("calls", 1)
+    speed = summary.get("updates_per_s_per_seed")
+    lines.append(f"  time{f' over {calls} calls' if calls > 1 else ''}: compile {t['compile_s']:.0f} s, "
+                 f"train {t['train_s']:.0f} s{f' ({speed:.0f} updates/s per seed)' if speed else ''}, "
+                 f"eval {t['eval_s']:.0f} s, anchors {t.get('anchors_s', 0.0):.0f} s, "
                  f"COCOA models {t['cocoa_fit_s']:.0f} s")
     return "\n".join(lines)
 

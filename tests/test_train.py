@@ -93,6 +93,16 @@ def test_kill_and_resume_equals_straight_run(hopper_file, tmp_path):
     a, _ = _final_states(cfg, tmp_path / "straight")
     b, meta = _final_states(cfg, tmp_path / "resumed")
     assert meta["epoch"] == 4
+    # The summary's seconds are the run's totals over the calls that saved (stop_after=0 saved nothing):
+    # epochs 1-3, then 4; each call's first epoch compiles, so epochs 2 and 3 alone are timed as training.
+    assert straight["calls"] == 1 and straight["timings"] == straight["timings_this_call"]
+    assert resumed["calls"] == meta["cost"]["calls"] == 2 and meta["cost"]["train_epochs"] == 2
+    total, this_call = resumed["timings"], resumed["timings_this_call"]
+    assert total["compile_s"] > this_call["compile_s"] > 0 and this_call["train_s"] == 0 < total["train_s"]
+    # The last checkpoint precedes only the final last-k evaluation.
+    assert {k: v for k, v in total.items() if k != "eval_s"} == {k: v for k, v in meta["cost"]["timings"].items()
+                                                                 if k != "eval_s"}
+    assert resumed["updates_per_s_per_seed"] == pytest.approx(cfg.steps_per_epoch * 2 / total["train_s"])
     jax.tree.map(np.testing.assert_array_equal, a, b)
     # The run wrote its artefacts.
     for name in ("config.json", "summary.json", "metrics.csv", "learning_curve.png"):
@@ -277,6 +287,9 @@ def test_cocoa_run_seed_alone_equals_the_vmapped_run(hopper_file, tmp_path, monk
         saved = ckptr.metadata(steps / "1" / "tree").item_metadata.tree["states"]
     assert saved["cocoa"] is None and {"actor", "step"} <= set(saved), saved["cocoa"]
     both = train(_cfg(local, checkpoint_every=1, **kw), tmp_path / "both", progress=False)
+    # Its totals count the two calls that saved a step checkpoint; the models were fitted in the first.
+    assert both["calls"] == 2 and both["timings_this_call"]["anchors_s"] > 0
+    assert both["timings"]["cocoa_fit_s"] > both["timings_this_call"]["cocoa_fit_s"]
     alone = train(_cfg(hopper_file, num_seeds=1, first_seed=1, **kw), tmp_path / "alone", progress=False)
     models = {}
     for name, n in (("both", 2), ("alone", 1)):
