@@ -511,7 +511,7 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
             metrics = jax.device_get(metrics)
             dt = time.perf_counter() - t0
             timings["compile_s" if epoch == start_epoch + 1 else "train_s"] += dt
-            train_epochs += epoch > start_epoch + 1
+            train_epochs += int(epoch > start_epoch + 1)
 
             slot = epoch - (cfg.epochs - last_k) - 1  # position in the last-k window, if inside it
             if slot >= 0:
