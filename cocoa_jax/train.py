@@ -361,7 +361,6 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     # This call's seconds; the run's totals over every call add the earlier calls' (saved in each step
     # checkpoint's meta), so a run done in legs reports what it cost in all.
     timings: dict[str, float] = dict.fromkeys(TIMING_KEYS, 0.0)
-    train_epochs = 0  # epochs timed into train_s (each call's first epoch compiles)
 
     raw, source = load_raw(cfg)
     log.info("data: %s", source)
@@ -482,16 +481,18 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
     end_epoch = cfg.epochs if stop_after is None else min(cfg.epochs, start_epoch + stop_after)
     bar = _progress(progress, cfg.epochs, start_epoch, f"{cfg.algo}{'+cocoa' if cfg.cocoa else ''} {cfg.task}")
 
-    def run_cost():
-        """The run's totals so far: the earlier calls' and this one's."""
+    def run_cost(epoch):
+        """The run's totals up to ``epoch``: the earlier calls' and this one's. This call's first epoch
+        compiles, so its later ones alone are timed into train_s."""
         return {"timings": {k: earlier["timings"].get(k, 0.0) + timings[k] for k in TIMING_KEYS},
-                "train_epochs": earlier["train_epochs"] + train_epochs, "calls": earlier["calls"] + 1}
+                "train_epochs": earlier["train_epochs"] + max(0, epoch - start_epoch - 1),
+                "calls": earlier["calls"] + 1}
 
     def save(epoch):
         store.save(epoch, checkpoint_tree(states, snapshots, group.buffer, filled_snapshots(epoch),
                                           len(group.epochs)),
                    {"epoch": epoch, "history": history, "pending_evals": group.epochs, "cocoa_models_apart": True,
-                    "cost": run_cost()})
+                    "cost": run_cost(epoch)})
 
     slowest_epoch_s = 0.0  # compile excluded
 
@@ -511,7 +512,6 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
             metrics = jax.device_get(metrics)
             dt = time.perf_counter() - t0
             timings["compile_s" if epoch == start_epoch + 1 else "train_s"] += dt
-            train_epochs += int(epoch > start_epoch + 1)
 
             slot = epoch - (cfg.epochs - last_k) - 1  # position in the last-k window, if inside it
             if slot >= 0:
@@ -573,7 +573,7 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
         "last_k_score_per_epoch": last_scores.mean(axis=2).tolist(),  # [K, S]
         "best_score_per_seed": best_per_seed.tolist(), "best_score_mean": float(best_per_seed.mean()),
         "best_score_std": float(best_per_seed.std()),
-        "data": data_info, **summary_cost(run_cost(), timings, cfg.steps_per_epoch),
+        "data": data_info, **summary_cost(run_cost(end_epoch), timings, cfg.steps_per_epoch),
         "workdir": str(workdir),
     }
     atomic_write_json(workdir / "summary.json", summary)
