@@ -10,7 +10,10 @@
 #    unpacks any runs_carry/*.tgz (e.g. another run's COCOA models, for --cocoa_models_from).
 # 3. Trains with --time_budget_s so that the leg ends SECONDS after this script started, with a margin
 #    for the final evaluation, the save and the packing; a training that overruns anyway is killed 15 s
-#    before the end, and what it saved is packed.
+#    before the end, and what it saved is packed. MARGIN (default 120 s) must cover scoring the pending
+#    learning-curve group, which the budget stop does before its last save: up to 25 snapshots, ~60-90 s
+#    on hopper when the evaluator still has to compile. A leg killed before that save ships the group's
+#    snapshots too (CQL at epoch 250: 70 MB packed, more than one call can carry).
 # 4. Ships the run to $OUT: if complete, NAME_small.tgz (logs, summary, plot; no checkpoints) and
 #    NAME_models.tgz (its fitted COCOA models, if any); otherwise NAME.tgz.partNN, 15 MiB pieces of
 #    the run with only its newest step checkpoint. Copy those into runs_carry/ for the next leg.
@@ -19,7 +22,7 @@ NAME=$1; SECONDS_TOTAL=$2; shift 2
 T0=$(date +%s)
 OUT=${OUT:?set OUT to the folder to ship back}
 TASK=${TASK:-hopper-medium-v2}
-MARGIN=${MARGIN:-50}
+MARGIN=${MARGIN:-120}
 mkdir -p /tmp/runs /tmp/ds "$OUT"
 LOG=$OUT/log_$NAME.txt
 if [ -z "${DS:-}" ]; then
@@ -65,5 +68,8 @@ else
   for s in $STEPS; do [ "$s" != "$LAST" ] && EXCLUDE+=(--exclude=$NAME/checkpoints/steps/$s); done
   # (orbax writes into *.orbax-checkpoint-tmp* and renames when done: a killed save leaves only that)
   tar czf - "${EXCLUDE[@]}" --exclude='*.orbax-checkpoint-tmp*' $NAME | split -b 15M -d - "$OUT/$NAME.tgz.part"
+  PACKED=$(cat "$OUT/$NAME.tgz.part"* | wc -c)
+  # A call carries (and ships back) at most 64 MiB, the wheels included.
+  [ "$PACKED" -gt $((40 * 1024 * 1024)) ] && echo "leg $NAME: packed run is $((PACKED / 1048576)) MiB: with the wheels it does not fit one call's carry" | tee -a "$LOG"
 fi
 ls -la "$OUT"
