@@ -20,6 +20,7 @@
 set -u
 NAME=$1; SECONDS_TOTAL=$2; shift 2
 T0=$(date +%s)
+ROOT=$(pwd)
 OUT=${OUT:?set OUT to the folder to ship back}
 TASK=${TASK:-hopper-medium-v2}
 MARGIN=${MARGIN:-120}
@@ -68,8 +69,11 @@ else
   for s in $STEPS; do [ "$s" != "$LAST" ] && EXCLUDE+=(--exclude=$NAME/checkpoints/steps/$s); done
   # (orbax writes into *.orbax-checkpoint-tmp* and renames when done: a killed save leaves only that)
   tar czf - "${EXCLUDE[@]}" --exclude='*.orbax-checkpoint-tmp*' $NAME | split -b 15M -d - "$OUT/$NAME.tgz.part"
-  PACKED=$(cat "$OUT/$NAME.tgz.part"* | wc -c)
-  # A call carries (and ships back) at most 64 MiB, the wheels included.
-  [ "$PACKED" -gt $((40 * 1024 * 1024)) ] && echo "leg $NAME: packed run is $((PACKED / 1048576)) MiB: with the wheels it does not fit one call's carry" | tee -a "$LOG"
+  # The next call carries the working tree, the wheels and these pieces: at most 64 MiB in all.
+  PACKED=$(du -cb "$OUT/$NAME.tgz.part"* | tail -1 | cut -f1)
+  BESIDE=$(du -sb --exclude=runs_carry --exclude=__pycache__ "$ROOT" | cut -f1)
+  ROOM=$(( 64 * 1024 * 1024 - BESIDE ))
+  [ "$PACKED" -gt "$ROOM" ] && echo "leg $NAME: packed run is $((PACKED / 1048576)) MiB, more than the \
+$((ROOM / 1048576)) MiB that one call can carry beside the working tree and the wheels" | tee -a "$LOG"
 fi
 ls -la "$OUT"
