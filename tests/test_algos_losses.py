@@ -222,6 +222,71 @@ def test_iql_q_target_and_advantage_use_the_right_value_params(advantage_v):
     assert not np.isclose(other.mean(), w.mean(), rtol=1e-5)  # the two variants are distinguishable here
 
 
+def _actor_np(params, obs, eps):
+    """Kit tanh-Gaussian actor in numpy: (a, log π(a)) for standard-normal draws ``eps`` [..., B, act]."""
+    p = params["params"]
+    h = np.maximum(obs @ _np(p["trunk"]["mlp"]["Linear_0"]["kernel"]) + _np(p["trunk"]["mlp"]["Linear_0"]["bias"]), 0)
+    mu = h @ _np(p["mu"]["kernel"]) + _np(p["mu"]["bias"])
+    ls = np.clip(h @ _np(p["log_std"]["kernel"]) + _np(p["log_std"]["bias"]), -5.0, 2.0)
+    u = mu + np.exp(ls) * eps
+    logp = (-0.5 * eps**2 - ls - 0.5 * math.log(2 * math.pi)).sum(-1) - np.log(1 - np.tanh(u) ** 2 + 1e-6).sum(-1)
+    return np.tanh(u), logp
+
+
+@pytest.mark.parametrize("backup", ["deterministic", "entropy", "max_q"])
+def test_cql_update_order_by_hand(backup):
+    """Kit order (offlinerlkit.md §3.2): the actor steps on the pre-update critics and α; then α; then the
+    critics, whose TD target and proposals come from the UPDATED actor (and, with the entropy backup, the
+    updated α). Each check also computes the other order, which must differ: large learning rates make the
+    one-step changes visible."""
+    config = algos.CQLConfig(net=TINY, actor_lr=0.05, alpha_lr=0.5, deterministic_backup=backup != "entropy",
+                             max_q_backup=backup == "max_q", num_repeat_actions=4)
+    n, obs_dim, act_dim, nr = 6, 3, 2, 4
+    st = jax.jit(lambda k: cql.init(k, config, obs_dim, act_dim))(jax.random.PRNGKey(0))
+    rng = np.random.default_rng(4)
+    obs, next_obs = (rng.normal(size=(n, obs_dim)).astype(np.float32) for _ in range(2))
+    act = rng.uniform(-1, 1, (n, act_dim)).astype(np.float32)
+    r, d = rng.normal(size=n).astype(np.float32), np.array([0, 1, 0, 0, 1, 0], np.float32)
+    b = Batch(*(jnp.asarray(x) for x in (obs, act, r, next_obs, d)))
+    key = jax.random.PRNGKey(7)
+    new, m = jax.jit(cql.make_update(config, act_dim))(st, b, key)
+    _, k_pi, k_next, k_cql = jax.random.split(key, 4)
+    k_cpi = jax.random.split(k_cql, 3)[0]
+    q_min = lambda crit, o, a: np.minimum(_q_np(crit, 0, o, a), _q_np(crit, 1, o, a))  # noqa: E731
+
+    # actor: L = mean(α·log π − min Q) with α = 1 (log α = 0) and the critics before this step
+    a, logp = _actor_np(st.actor.params, obs, _np(jax.random.normal(k_pi, (n, act_dim))))
+    np.testing.assert_allclose(float(m["actor_loss"]), np.mean(logp - q_min(st.critic.params, obs, a)),
+                               rtol=1e-5, atol=1e-6)
+    assert not np.isclose(float(m["actor_loss"]), np.mean(logp - q_min(new.critic.params, obs, a)), rtol=1e-5)
+    # α: Adam's first step moves log α by lr·sign(mean(log π + H)), here ±0.5
+    log_alpha = 0.5 * np.sign(np.mean(logp - act_dim))
+    np.testing.assert_allclose(float(new.alpha.params), log_alpha, rtol=1e-4)
+
+    # target from the updated actor at s' and the target critics before this step
+    def target(actor_params, alpha):
+        if backup == "max_q":
+            a2, _ = _actor_np(actor_params, next_obs, _np(jax.random.normal(k_next, (nr, n, act_dim))))
+            q2 = np.stack([_q_np(st.critic_target, i, next_obs, a2).max(0) for i in range(2)]).min(0)
+        else:
+            a2, logp2 = _actor_np(actor_params, next_obs, _np(jax.random.normal(k_next, (n, act_dim))))
+            q2 = q_min(st.critic_target, next_obs, a2) - (0.0 if backup == "deterministic" else alpha * logp2)
+        return np.mean(r + 0.99 * (1 - d) * q2)
+
+    np.testing.assert_allclose(float(m["target_q_mean"]), target(new.actor.params, np.exp(log_alpha)), rtol=1e-5)
+    assert not np.isclose(float(m["target_q_mean"]), target(st.actor.params, np.exp(log_alpha)), rtol=1e-5)
+    if backup == "entropy":
+        assert not np.isclose(float(m["target_q_mean"]), target(new.actor.params, 1.0), rtol=1e-5)
+
+    # CQL proposals π(·|s) from the updated actor, scored by the online critics before their step
+    def q_pi(actor_params):
+        a_pi, _ = _actor_np(actor_params, obs, _np(jax.random.normal(k_cpi, (nr, n, act_dim))))
+        return np.mean([_q_np(st.critic.params, i, obs, a_pi) for i in range(2)])
+
+    np.testing.assert_allclose(float(m["q_pi_mean"]), q_pi(new.actor.params), rtol=1e-5)
+    assert not np.isclose(float(m["q_pi_mean"]), q_pi(st.actor.params), rtol=1e-5)
+
+
 def test_bc_mse_by_hand():
     config = algos.BCConfig(net=TINY)
     st, obs, act, m = _first_update(bc, config, 6, 2, 2, seed=2, reward=0.0)
