@@ -287,6 +287,24 @@ def test_cql_update_order_by_hand(backup):
     assert not np.isclose(float(m["q_pi_mean"]), q_pi(st.actor.params), rtol=1e-5)
 
 
+def test_training_evaluation_acts_with_the_mean_action():
+    """The trainer's evaluator passes key=None (offlinerlkit.md §1.6: deterministic evaluation): CQL acts with
+    max_a·tanh(mu), by hand; a stochastic call differs from it and needs a key."""
+    from cocoa_jax.train import _policy_apply
+
+    algo = algos.make_algorithm("cql", 3, 2, algos.CQLConfig(net=TINY))
+    pp = algo.policy_params(algo.init(jax.random.PRNGKey(1)))
+    obs = np.random.default_rng(0).normal(size=(5, 3)).astype(np.float32)
+    p = pp.actor["params"]
+    h = np.maximum(obs @ _np(p["trunk"]["mlp"]["Linear_0"]["kernel"]) + _np(p["trunk"]["mlp"]["Linear_0"]["bias"]), 0)
+    mode = np.tanh(h @ _np(p["mu"]["kernel"]) + _np(p["mu"]["bias"]))
+    np.testing.assert_allclose(_np(_policy_apply(algo)(pp, jnp.asarray(obs), None)), mode, rtol=1e-5, atol=1e-6)
+    noisy = _np(_policy_apply(algo)(pp, jnp.asarray(obs), jax.random.PRNGKey(2)))
+    assert not np.allclose(noisy, mode, atol=1e-3)
+    with pytest.raises(ValueError, match="needs a key"):
+        algo.act(pp, jnp.asarray(obs), None, False)
+
+
 def test_bc_mse_by_hand():
     config = algos.BCConfig(net=TINY)
     st, obs, act, m = _first_update(bc, config, 6, 2, 2, seed=2, reward=0.0)
