@@ -10,10 +10,12 @@
 #    unpacks any runs_carry/*.tgz (e.g. another run's COCOA models, for --cocoa_models_from).
 # 3. Trains with --time_budget_s so that the leg ends SECONDS after this script started, with a margin
 #    for the final evaluation, the save and the packing; a training that overruns anyway is killed 15 s
-#    before the end, and what it saved is packed. MARGIN (default 120 s) must cover scoring the pending
-#    learning-curve group, which the budget stop does before its last save: up to 25 snapshots, ~60-90 s
-#    on hopper when the evaluator still has to compile. A leg killed before that save ships the group's
-#    snapshots too (CQL at epoch 250: 70 MB packed, more than one call can carry).
+#    before the end, and what it saved is packed. MARGIN (default 150 s) less those 15 s must cover
+#    scoring the pending learning-curve group, which the budget stop does before its last save, the save
+#    and the exit. With a 120 s margin, CQL on hopper (12 snapshots at 4 seeds, the evaluator still to
+#    compile, an H100) saved but was killed exiting, 107 s after its stop. A leg killed
+#    before that save ships the group's snapshots too (CQL at epoch 250: 70 MB packed, more than one call
+#    can carry).
 # 4. Ships the run to $OUT: if complete, NAME_small.tgz (logs, summary, plot; no checkpoints) and
 #    NAME_models.tgz (its fitted COCOA models, if any); otherwise NAME.tgz.partNN, 15 MiB pieces of
 #    the run with only its newest step checkpoint. Copy those into runs_carry/ for the next leg.
@@ -23,7 +25,7 @@ T0=$(date +%s)
 ROOT=$(pwd)
 OUT=${OUT:?set OUT to the folder to ship back}
 TASK=${TASK:-hopper-medium-v2}
-MARGIN=${MARGIN:-120}
+MARGIN=${MARGIN:-150}
 mkdir -p /tmp/runs /tmp/ds "$OUT"
 LOG=$OUT/log_$NAME.txt
 if [ -z "${DS:-}" ]; then
