@@ -69,6 +69,12 @@ MJX_EVAL_BATCH = 1024  # episodes per MJX evaluation call the automatic eval_gro
 MAX_CURVE_BUFFER_BYTES = 256 * 2**20
 
 
+# OfflineRL-Kit's run scripts (offlinerlkit.md §0): run_bc.py trains 200 epochs and evaluates 20 episodes
+# per epoch; run_cql.py and run_iql.py train 1000 and evaluate 10.
+REFERENCE_EPOCHS = {"bc": 200, "default": 1000}
+REFERENCE_EVAL_EPISODES = {"bc": 20, "default": 10}
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """One training run of ``num_seeds`` seeds. Defaults follow OfflineRL-Kit's run scripts."""
@@ -79,10 +85,10 @@ class TrainConfig:
     num_seeds: int = 4
     seed: int = 0
     first_seed: int = 0  # index of this run's first seed (rerun seed i alone: num_seeds=1, first_seed=i)
-    epochs: int = 1000
+    epochs: int | None = None  # None: the Kit's run script's (REFERENCE_EPOCHS)
     steps_per_epoch: int = 1000
     batch_size: int = 256
-    eval_episodes: int = 10
+    eval_episodes: int | None = None  # per seed and evaluation; None: the Kit's (REFERENCE_EVAL_EPISODES)
     eval_every: int = 10  # learning-curve evaluation every this many epochs (before the final window)
     # Learning-curve evaluations batched into one call: MJX evaluation is latency-bound (a step of
     # 1,024 episodes costs about what a step of 40 does), so the curve's scores are logged when a group
@@ -111,6 +117,9 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.eval_backend={self.eval_backend!r}: expected one of {EVAL_BACKENDS}")
         if self.algo not in algos.ALGORITHMS:
             raise ValueError(f"unknown algorithm {self.algo!r}: expected one of {list(algos.ALGORITHMS)}")
+        for name, table in (("epochs", REFERENCE_EPOCHS), ("eval_episodes", REFERENCE_EVAL_EPISODES)):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, table.get(self.algo, table["default"]))
         data_lib.parse_task(self.task)
         for name in ("num_seeds", "epochs", "steps_per_epoch", "batch_size", "eval_episodes", "eval_every",
                      "eval_group", "last_k", "checkpoint_every"):

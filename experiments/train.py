@@ -31,7 +31,8 @@ flags.DEFINE_integer("first_seed", 0, "Index of the run's first seed: --num_seed
 flags.DEFINE_integer("epochs", None, "Epochs (default: 200 for BC, 1000 otherwise, as the Kit).")
 flags.DEFINE_integer("steps_per_epoch", 1000, "Updates per epoch.")
 flags.DEFINE_integer("batch_size", 256, "Batch size per seed.")
-flags.DEFINE_integer("eval_episodes", 10, "Evaluation episodes per seed.")
+flags.DEFINE_integer("eval_episodes", None, "Evaluation episodes per seed (default: 20 for BC, 10 otherwise, as "
+                     "the Kit).")
 flags.DEFINE_integer("eval_every", 10, "Learning-curve evaluation interval in epochs.")
 flags.DEFINE_integer("eval_group", None, "Learning-curve evaluations batched into one call (scores logged per "
                      "group). Default: 10 with the CPU evaluator; with MJX enough for >= 1,024 episodes per call.")
@@ -72,11 +73,10 @@ def build_config():
             if name not in field_names:
                 raise app.UsageError(f"--{name} does not apply to --algo={FLAGS.algo}")
             overrides[name] = value
-    epochs = FLAGS.epochs if FLAGS.epochs is not None else (200 if FLAGS.algo == "bc" else 1000)
     return TrainConfig(
         algo=FLAGS.algo, task=FLAGS.task, cocoa=FLAGS.cocoa, num_seeds=FLAGS.num_seeds, seed=FLAGS.seed,
         first_seed=FLAGS.first_seed,
-        epochs=epochs, steps_per_epoch=FLAGS.steps_per_epoch, batch_size=FLAGS.batch_size,
+        epochs=FLAGS.epochs, steps_per_epoch=FLAGS.steps_per_epoch, batch_size=FLAGS.batch_size,
         eval_episodes=FLAGS.eval_episodes, eval_every=FLAGS.eval_every, eval_group=FLAGS.eval_group, last_k=FLAGS.last_k,
         checkpoint_every=FLAGS.checkpoint_every, eval_backend=FLAGS.eval_backend,
         solver_iterations=FLAGS.solver_iterations, ls_iterations=FLAGS.ls_iterations,

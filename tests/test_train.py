@@ -2,6 +2,8 @@
 
 import dataclasses
 import json
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -164,6 +166,27 @@ def test_automatic_eval_group():
     assert TrainConfig(num_seeds=4, eval_group=7, **run).curve_group_size("mjx", actor_bytes=2**30) == 7
     with pytest.raises(ValueError, match="eval_group"):
         TrainConfig(eval_group=0)
+
+
+def test_run_length_and_episodes_default_to_the_kit_scripts():
+    """offlinerlkit.md §0: run_bc.py trains 200 epochs with 20 evaluation episodes, CQL and IQL 1000 with 10;
+    explicit values win, and the resolved numbers are what the run records."""
+    assert (TrainConfig(algo="bc").epochs, TrainConfig(algo="bc").eval_episodes) == (200, 20)
+    for algo in ("cql", "iql"):
+        assert (TrainConfig(algo=algo).epochs, TrainConfig(algo=algo).eval_episodes) == (1000, 10)
+    assert (TrainConfig(algo="bc", epochs=7, eval_episodes=3).epochs, TrainConfig(algo="bc", eval_episodes=3)
+            .eval_episodes) == (7, 3)
+    assert dataclasses.replace(TrainConfig(algo="bc"), num_seeds=2).eval_episodes == 20
+    assert TrainConfig(algo="iql").algo_config().num_epochs == 1000  # the cosine schedule spans the run
+    with pytest.raises(ValueError, match="eval_episodes must be >= 1"):
+        TrainConfig(algo="bc", eval_episodes=0)
+    # the CLI leaves them to the config unless given
+    code = ("from absl import flags; from experiments import train as t; flags.FLAGS(['x', '--workdir=w', {}]); "
+            "c = t.build_config(); print(c.epochs, c.eval_episodes)")
+    cases = (("'--algo=bc'", "200 20"), ("'--algo=cql'", "1000 10"), ("'--algo=bc', '--eval_episodes=4'", "200 4"))
+    for args, want in cases:
+        out = subprocess.run([sys.executable, "-c", code.format(args)], capture_output=True, text=True, check=True)
+        assert out.stdout.split() == want.split(), out.stderr
 
 
 def test_resume_keeps_the_started_eval_group(hopper_file, tmp_path):
