@@ -305,6 +305,56 @@ def test_training_evaluation_acts_with_the_mean_action():
         algo.act(pp, jnp.asarray(obs), None, False)
 
 
+def _value_np(params, x):
+    p = params["params"]
+    return _mlp_np([(_np(p["trunk"]["mlp"]["Linear_0"]["kernel"]), _np(p["trunk"]["mlp"]["Linear_0"]["bias"])),
+                    (_np(p["out"]["kernel"]), _np(p["out"]["bias"]))], x)[:, 0]
+
+
+def test_iql_step_by_hand_with_distinct_target_critics_and_terminals():
+    """One IQL step (offlinerlkit.md §4.3) where the target critics differ from the online ones and some rows
+    are terminal: L_V and the advantage use the TARGET critics, the Q target is r + γ(1−d)·V_new(s'), the
+    actor loss is −mean(w·log N(a | tanh(mu), exp(log_std))), and the targets move by Polyak τ = 0.005."""
+    config = algos.IQLConfig(net=TINY)
+    n, obs_dim, act_dim = 7, 3, 2
+    st = jax.jit(lambda k: iql.init(k, config, obs_dim, act_dim))(jax.random.PRNGKey(2))
+    leaves, tree = jax.tree.flatten(st.critic_target)
+    noise = jax.random.split(jax.random.PRNGKey(9), len(leaves))
+    st = st.replace(critic_target=jax.tree.unflatten(
+        tree, [x + 0.5 * jax.random.normal(k, x.shape) for x, k in zip(leaves, noise)]))
+    rng = np.random.default_rng(5)
+    obs, next_obs = (rng.normal(size=(n, obs_dim)).astype(np.float32) for _ in range(2))
+    act = rng.uniform(-0.9, 0.9, (n, act_dim)).astype(np.float32)
+    r, d = rng.normal(size=n).astype(np.float32), np.array([0, 1, 0, 1, 0, 0, 1], np.float32)
+    b = Batch(*(jnp.asarray(x) for x in (obs, act, r, next_obs, d)))
+    new, m = jax.jit(iql.make_update(config, act_dim))(st, b, jax.random.PRNGKey(0))
+
+    def q_min(params):
+        return np.minimum(_q_np(params, 0, obs, act), _q_np(params, 1, obs, act))
+
+    expectile = lambda u: np.mean(np.where(u > 0, 0.7, 0.3) * u**2)  # noqa: E731
+    v_old = _value_np(st.value.params, obs)
+    np.testing.assert_allclose(float(m["value_loss"]), expectile(q_min(st.critic_target) - v_old), rtol=1e-5)
+    assert not np.isclose(float(m["value_loss"]), expectile(q_min(st.critic.params) - v_old), rtol=1e-3)
+
+    y = r + 0.99 * (1 - d) * _value_np(new.value.params, next_obs)
+    np.testing.assert_allclose(float(m["target_q_mean"]), y.mean(), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(float(m["q1_loss"]), np.mean((_q_np(st.critic.params, 0, obs, act) - y) ** 2),
+                               rtol=1e-5)
+
+    w = np.minimum(np.exp(3.0 * (q_min(st.critic_target) - _value_np(new.value.params, obs))), 100.0)
+    p = st.actor.params["params"]
+    h = np.maximum(obs @ _np(p["trunk"]["mlp"]["Linear_0"]["kernel"]) + _np(p["trunk"]["mlp"]["Linear_0"]["bias"]), 0)
+    mean, ls = np.tanh(h @ _np(p["mu"]["kernel"]) + _np(p["mu"]["bias"])), _np(p["log_std"])
+    logp = (-0.5 * ((act - mean) / np.exp(ls)) ** 2 - ls - 0.5 * math.log(2 * math.pi)).sum(-1)
+    np.testing.assert_allclose(float(m["actor_loss"]), -np.mean(w * logp), rtol=1e-5)
+
+    np.testing.assert_allclose(
+        _np(new.critic_target["params"]["critics"]["out"]["kernel"]),
+        0.995 * _np(st.critic_target["params"]["critics"]["out"]["kernel"])
+        + 0.005 * _np(new.critic.params["params"]["critics"]["out"]["kernel"]), rtol=1e-5, atol=1e-7)
+
+
 def test_bc_mse_by_hand():
     config = algos.BCConfig(net=TINY)
     st, obs, act, m = _first_update(bc, config, 6, 2, 2, seed=2, reward=0.0)
