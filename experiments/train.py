@@ -53,6 +53,9 @@ flags.DEFINE_float("critic_lr", None, "Critic learning rate.")
 flags.DEFINE_integer("dynamics_max_epochs", None, "+COCOA: cap on dynamics epochs (default: early stop only).")
 flags.DEFINE_enum("matmul_precision", "default", ["default", "float32", "tensorfloat32", "bfloat16"],
                   "jax_default_matmul_precision for training.")
+flags.DEFINE_bool("layernorm", False, "LayerNorm after every hidden ReLU of the MLPs (the post-bilinear MLP with "
+                  "--cocoa). Off: OfflineRL-Kit's networks and the authors' --layernorm default; on: the paper's "
+                  "'all with layer normalisation' reading.")
 flags.DEFINE_enum("compute_dtype", "float32", ["float32", "bfloat16"],
                   "Network trunk compute dtype: float32 (reference) or bfloat16 (mixed precision; GPU).")
 flags.DEFINE_bool("deterministic_gpu", False, "XLA:GPU deterministic reductions/scatters (MJX physics is "
@@ -73,6 +76,9 @@ def build_config():
             if name not in field_names:
                 raise app.UsageError(f"--{name} does not apply to --algo={FLAGS.algo}")
             overrides[name] = value
+    if FLAGS.layernorm:
+        net = algos.paper_config(FLAGS.algo, FLAGS.task, cocoa=FLAGS.cocoa).net_config()
+        overrides["net"] = dataclasses.replace(net, layernorm=True)
     return TrainConfig(
         algo=FLAGS.algo, task=FLAGS.task, cocoa=FLAGS.cocoa, num_seeds=FLAGS.num_seeds, seed=FLAGS.seed,
         first_seed=FLAGS.first_seed,

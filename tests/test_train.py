@@ -168,7 +168,7 @@ def test_automatic_eval_group():
         TrainConfig(eval_group=0)
 
 
-def test_run_length_and_episodes_default_to_the_kit_scripts():
+def test_run_defaults_follow_the_kit_scripts():
     """offlinerlkit.md §0: run_bc.py trains 200 epochs with 20 evaluation episodes, CQL and IQL 1000 with 10;
     explicit values win, and the resolved numbers are what the run records."""
     assert (TrainConfig(algo="bc").epochs, TrainConfig(algo="bc").eval_episodes) == (200, 20)
@@ -184,6 +184,14 @@ def test_run_length_and_episodes_default_to_the_kit_scripts():
     code = ("from absl import flags; from experiments import train as t; flags.FLAGS(['x', '--workdir=w', {}]); "
             "c = t.build_config(); print(c.epochs, c.eval_episodes)")
     cases = (("'--algo=bc'", "200 20"), ("'--algo=cql'", "1000 10"), ("'--algo=bc', '--eval_episodes=4'", "200 4"))
+    for args, want in cases:
+        out = subprocess.run([sys.executable, "-c", code.format(args)], capture_output=True, text=True, check=True)
+        assert out.stdout.split() == want.split(), out.stderr
+    # --layernorm switches LN on in the algorithm's own networks and changes nothing else
+    code = ("from absl import flags; from experiments import train as t; flags.FLAGS(['x', '--workdir=w', {}]); "
+            "n = t.build_config().algo_config().net_config(); print(n.layernorm, n.init, *n.hidden_dims)")
+    cases = (("'--algo=iql'", "False orthogonal 256 256"), ("'--algo=iql', '--layernorm'", "True orthogonal 256 256"),
+             ("'--algo=cql', '--layernorm'", "True torch 256 256 256"))
     for args, want in cases:
         out = subprocess.run([sys.executable, "-c", code.format(args)], capture_output=True, text=True, check=True)
         assert out.stdout.split() == want.split(), out.stderr
