@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import pathlib
 import subprocess
 import sys
 
@@ -14,9 +15,10 @@ import pytest
 from cocoa_jax import algos, data
 from cocoa_jax.cocoa.pipeline import cocoa_state_template
 from cocoa_jax.networks import NetConfig
-from cocoa_jax.run_io import CheckpointStore
+from cocoa_jax.run_io import CheckpointStore, jsonable
 from cocoa_jax.train import TrainConfig, scan_mean_metrics, train
 
+REPO = pathlib.Path(__file__).resolve().parents[1]
 TINY_IQL = (("net", NetConfig(hidden_dims=(16, 16), init="orthogonal")),)
 TINY_BC = (("net", NetConfig(hidden_dims=(16, 16))),)
 
@@ -174,9 +176,11 @@ def test_run_defaults_follow_the_kit_scripts():
     assert (TrainConfig(algo="bc").epochs, TrainConfig(algo="bc").eval_episodes) == (200, 20)
     for algo in ("cql", "iql"):
         assert (TrainConfig(algo=algo).epochs, TrainConfig(algo=algo).eval_episodes) == (1000, 10)
-    assert (TrainConfig(algo="bc", epochs=7, eval_episodes=3).epochs, TrainConfig(algo="bc", eval_episodes=3)
-            .eval_episodes) == (7, 3)
+    given = TrainConfig(algo="bc", epochs=7, eval_episodes=3)
+    assert (given.epochs, given.eval_episodes) == (7, 3)
     assert dataclasses.replace(TrainConfig(algo="bc"), num_seeds=2).eval_episodes == 20
+    assert {k: jsonable(TrainConfig(algo="bc"))[k] for k in ("epochs", "eval_episodes")} == {"epochs": 200,
+                                                                                          "eval_episodes": 20}
     assert TrainConfig(algo="iql").algo_config().num_epochs == 1000  # the cosine schedule spans the run
     with pytest.raises(ValueError, match="eval_episodes must be >= 1"):
         TrainConfig(algo="bc", eval_episodes=0)
@@ -185,7 +189,8 @@ def test_run_defaults_follow_the_kit_scripts():
             "c = t.build_config(); print(c.epochs, c.eval_episodes)")
     cases = (("'--algo=bc'", "200 20"), ("'--algo=cql'", "1000 10"), ("'--algo=bc', '--eval_episodes=4'", "200 4"))
     for args, want in cases:
-        out = subprocess.run([sys.executable, "-c", code.format(args)], capture_output=True, text=True, check=True)
+        out = subprocess.run([sys.executable, "-c", code.format(args)], capture_output=True, text=True, check=True,
+                             cwd=REPO)
         assert out.stdout.split() == want.split(), out.stderr
     # --layernorm switches LN on in the algorithm's own networks and changes nothing else
     code = ("from absl import flags; from experiments import train as t; flags.FLAGS(['x', '--workdir=w', {}]); "
@@ -193,7 +198,8 @@ def test_run_defaults_follow_the_kit_scripts():
     cases = (("'--algo=iql'", "False orthogonal 256 256"), ("'--algo=iql', '--layernorm'", "True orthogonal 256 256"),
              ("'--algo=cql', '--layernorm'", "True torch 256 256 256"))
     for args, want in cases:
-        out = subprocess.run([sys.executable, "-c", code.format(args)], capture_output=True, text=True, check=True)
+        out = subprocess.run([sys.executable, "-c", code.format(args)], capture_output=True, text=True, check=True,
+                             cwd=REPO)
         assert out.stdout.split() == want.split(), out.stderr
 
 
