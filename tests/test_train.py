@@ -203,6 +203,20 @@ def test_run_defaults_follow_the_kit_scripts():
         assert out.stdout.split() == want.split(), out.stderr
 
 
+def test_only_iql_scales_the_rewards(hopper_file):
+    """offlinerlkit.md §0/§4.2: IQL trains on r·1000/(R_max − R_min); BC and CQL on the dataset's rewards."""
+    from cocoa_jax.train import load_raw, prepare_transitions
+
+    raw, _ = load_raw(_cfg(hopper_file))
+    out = {algo: prepare_transitions(_cfg(hopper_file, algo=algo, algo_overrides=()), raw)
+           for algo in ("bc", "cql", "iql")}
+    _, factor = data.scale_rewards_by_return_range(out["cql"][0])
+    assert "reward_scale" not in out["bc"][1] and "reward_scale" not in out["cql"][1]
+    assert out["iql"][1]["reward_scale"] == pytest.approx(factor) and abs(factor - 1.0) > 1e-3
+    np.testing.assert_array_equal(out["bc"][0].rewards, out["cql"][0].rewards)
+    np.testing.assert_allclose(out["iql"][0].rewards, out["cql"][0].rewards * factor, rtol=1e-6)
+
+
 def test_resume_keeps_the_started_eval_group(hopper_file, tmp_path):
     # A run started with groups of 2 resumes with the default (None) in groups of 2, whatever the
     # backend would pick now, and records the size it used.
