@@ -305,6 +305,31 @@ def test_training_evaluation_acts_with_the_mean_action():
         algo.act(pp, jnp.asarray(obs), None, False)
 
 
+def test_training_evaluation_acts_with_iql_and_bc_means():
+    """IQL's evaluation action is its tanh-bounded mean (Kit select_action, clipped to the bounds; the free
+    log-std plays no part); BC's is its deterministic max_a·tanh output. Both by hand through the trainer's
+    evaluator, which passes key=None."""
+    from cocoa_jax.train import _policy_apply
+
+    obs = np.random.default_rng(1).normal(size=(4, 3)).astype(np.float32)
+
+    def trunk(p):
+        k, b = p["trunk"]["mlp"]["Linear_0"]["kernel"], p["trunk"]["mlp"]["Linear_0"]["bias"]
+        return np.maximum(obs @ _np(k) + _np(b), 0)
+
+    for name, config, head in (("iql", algos.IQLConfig(net=TINY), "mu"), ("bc", algos.BCConfig(net=TINY), "out")):
+        algo = algos.make_algorithm(name, 3, 2, config)
+        pp = algo.policy_params(algo.init(jax.random.PRNGKey(3)))
+        p = pp.actor["params"]
+        want = np.tanh(trunk(p) @ _np(p[head]["kernel"]) + _np(p[head]["bias"]))
+        np.testing.assert_allclose(_np(_policy_apply(algo)(pp, jnp.asarray(obs), None)), want, rtol=1e-5, atol=1e-6)
+        noisy = _np(_policy_apply(algo)(pp, jnp.asarray(obs), jax.random.PRNGKey(2)))  # a stochastic call
+        if name == "iql":  # std exp(0) = 1 around the mean, clipped to the bounds
+            assert not np.allclose(noisy, want, atol=1e-2) and np.abs(noisy).max() <= 1.0
+        else:  # BC has no noise to add
+            np.testing.assert_allclose(noisy, want, rtol=1e-5, atol=1e-6)
+
+
 def _value_np(params, x):
     p = params["params"]
     return _mlp_np([(_np(p["trunk"]["mlp"]["Linear_0"]["kernel"]), _np(p["trunk"]["mlp"]["Linear_0"]["bias"])),

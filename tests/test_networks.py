@@ -199,6 +199,19 @@ def test_iql_orthogonal_init():
     np.testing.assert_allclose(head.T @ head, 2.0 * np.eye(3), atol=1e-4)
     assert np.all(np.asarray(p["mu"]["bias"]) == 0)
     np.testing.assert_array_equal(p["log_std"], np.zeros(3))
+    # the critics (each member on its own) and V: every layer orthogonal · √2, zero biases, members distinct
+    qp = jinit(N.make_critic(cfg, 2), jnp.zeros((1, 11)), jnp.zeros((1, 3)))["params"]["critics"]
+    vp = jinit(N.make_value(cfg), jnp.zeros((1, 11)))["params"]
+    layers = [(qp["trunk"]["mlp"][f"Linear_{j}"], i) for j in range(2) for i in range(2)]
+    layers += [(qp["out"], i) for i in range(2)]
+    layers += [(vp["trunk"]["mlp"][f"Linear_{j}"], None) for j in range(2)] + [(vp["out"], None)]
+    for layer, i in layers:
+        w, b = (np.asarray(layer[k] if i is None else layer[k][i]) for k in ("kernel", "bias"))
+        gram = w.T @ w if w.shape[0] >= w.shape[1] else w @ w.T  # the shorter side is orthonormal
+        np.testing.assert_allclose(gram, 2.0 * np.eye(gram.shape[0]), atol=1e-4)
+        assert np.all(b == 0)
+    k0 = np.asarray(qp["trunk"]["mlp"]["Linear_0"]["kernel"])
+    assert not np.allclose(k0[0], k0[1])
 
 
 def test_tanh_gaussian_log_prob_and_clamp():
