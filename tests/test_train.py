@@ -182,6 +182,10 @@ def test_run_defaults_follow_the_kit_scripts():
     assert {k: jsonable(TrainConfig(algo="bc"))[k] for k in ("epochs", "eval_episodes")} == {"epochs": 200,
                                                                                           "eval_episodes": 20}
     assert TrainConfig(algo="iql").algo_config().num_epochs == 1000  # the cosine schedule spans the run
+    # ... stepped once per epoch of this run: lr0·½(1 + cos(π·e/E)) for update counts in epoch e (from 0)
+    sched = TrainConfig(algo="iql", epochs=4, steps_per_epoch=3).algo_config().actor_schedule()
+    want = [3e-4 * 0.5 * (1 + np.cos(np.pi * (c // 3) / 4)) for c in range(12)]
+    np.testing.assert_allclose([float(sched(c)) for c in range(12)], want, rtol=1e-6)
     with pytest.raises(ValueError, match="eval_episodes must be >= 1"):
         TrainConfig(algo="bc", eval_episodes=0)
     # the CLI leaves them to the config unless given
