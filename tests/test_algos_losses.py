@@ -29,6 +29,22 @@ def _mlp_np(layers, x, out_act=None):
     return out_act(y) if out_act else y
 
 
+def _trunk_np(params, x):
+    """The TINY trunk (one hidden ReLU layer) of an actor or V network, in numpy."""
+    lin = params["params"]["trunk"]["mlp"]["Linear_0"]
+    return np.maximum(x @ _np(lin["kernel"]) + _np(lin["bias"]), 0.0)
+
+
+def _head_np(params, name, h):
+    """Linear head ``name`` on trunk features ``h``."""
+    p = params["params"][name]
+    return h @ _np(p["kernel"]) + _np(p["bias"])
+
+
+def _value_np(params, x):
+    return _head_np(params, "out", _trunk_np(params, x))[:, 0]
+
+
 def _critic_layers(params, i):
     p = params["params"]["critics"]
     return [(_np(p["trunk"]["mlp"]["Linear_0"]["kernel"][i]), _np(p["trunk"]["mlp"]["Linear_0"]["bias"][i])),
@@ -187,10 +203,7 @@ def test_iql_update_losses_by_hand():
     config = algos.IQLConfig(net=TINY)
     st, obs, act, m = _first_update(iql, config, 5, 2, 1, seed=1, reward=1.0)
     q = np.minimum(_q_np(st.critic_target, 0, obs, act), _q_np(st.critic_target, 1, obs, act))
-    pv = st.value.params["params"]
-    v = _mlp_np([(_np(pv["trunk"]["mlp"]["Linear_0"]["kernel"]), _np(pv["trunk"]["mlp"]["Linear_0"]["bias"])),
-                 (_np(pv["out"]["kernel"]), _np(pv["out"]["bias"]))], obs)[:, 0]
-    u = q - v
+    u = q - _value_np(st.value.params, obs)
     np.testing.assert_allclose(float(m["value_loss"]), np.mean(np.where(u > 0, 0.7, 0.3) * u**2), rtol=1e-5)
     assert algos.IQLConfig(cocoa=True).expectile_value == 0.6
 
@@ -208,26 +221,21 @@ def test_iql_q_target_and_advantage_use_the_right_value_params(advantage_v):
     b = Batch(jnp.asarray(obs), jnp.asarray(act), jnp.asarray(r), jnp.asarray(next_obs), jnp.zeros(n))
     new, m = jax.jit(iql.make_update(config, act_dim))(st, b, jax.random.PRNGKey(0))
 
-    def v_np(state, x):
-        p = state.value.params["params"]
-        return _mlp_np([(_np(p["trunk"]["mlp"]["Linear_0"]["kernel"]), _np(p["trunk"]["mlp"]["Linear_0"]["bias"])),
-                        (_np(p["out"]["kernel"]), _np(p["out"]["bias"]))], x)[:, 0]
-
     q = np.minimum(_q_np(st.critic_target, 0, obs, act), _q_np(st.critic_target, 1, obs, act))
-    np.testing.assert_allclose(float(m["target_q_mean"]), np.mean(r + 0.99 * v_np(new, next_obs)), rtol=1e-5)
-    v_adv = v_np(new if advantage_v == "updated" else st, obs)
+    y = r + 0.99 * _value_np(new.value.params, next_obs)
+    np.testing.assert_allclose(float(m["target_q_mean"]), np.mean(y), rtol=1e-5)
+    v_adv = _value_np((new if advantage_v == "updated" else st).value.params, obs)
     w = np.minimum(np.exp(3.0 * (q - v_adv)), 100.0)
     np.testing.assert_allclose(float(m["adv_weight_mean"]), w.mean(), rtol=1e-5)
-    other = np.minimum(np.exp(3.0 * (q - v_np(st if advantage_v == "updated" else new, obs))), 100.0)
+    other_v = _value_np((st if advantage_v == "updated" else new).value.params, obs)
+    other = np.minimum(np.exp(3.0 * (q - other_v)), 100.0)
     assert not np.isclose(other.mean(), w.mean(), rtol=1e-5)  # the two variants are distinguishable here
 
 
 def _actor_np(params, obs, eps):
     """Kit tanh-Gaussian actor in numpy: (a, log π(a)) for standard-normal draws ``eps`` [..., B, act]."""
-    p = params["params"]
-    h = np.maximum(obs @ _np(p["trunk"]["mlp"]["Linear_0"]["kernel"]) + _np(p["trunk"]["mlp"]["Linear_0"]["bias"]), 0)
-    mu = h @ _np(p["mu"]["kernel"]) + _np(p["mu"]["bias"])
-    ls = np.clip(h @ _np(p["log_std"]["kernel"]) + _np(p["log_std"]["bias"]), -5.0, 2.0)
+    h = _trunk_np(params, obs)
+    mu, ls = _head_np(params, "mu", h), np.clip(_head_np(params, "log_std", h), -5.0, 2.0)
     u = mu + np.exp(ls) * eps
     logp = (-0.5 * eps**2 - ls - 0.5 * math.log(2 * math.pi)).sum(-1) - np.log(1 - np.tanh(u) ** 2 + 1e-6).sum(-1)
     return np.tanh(u), logp
@@ -295,9 +303,7 @@ def test_training_evaluation_acts_with_the_mean_action():
     algo = algos.make_algorithm("cql", 3, 2, algos.CQLConfig(net=TINY))
     pp = algo.policy_params(algo.init(jax.random.PRNGKey(1)))
     obs = np.random.default_rng(0).normal(size=(5, 3)).astype(np.float32)
-    p = pp.actor["params"]
-    h = np.maximum(obs @ _np(p["trunk"]["mlp"]["Linear_0"]["kernel"]) + _np(p["trunk"]["mlp"]["Linear_0"]["bias"]), 0)
-    mode = np.tanh(h @ _np(p["mu"]["kernel"]) + _np(p["mu"]["bias"]))
+    mode = np.tanh(_head_np(pp.actor, "mu", _trunk_np(pp.actor, obs)))
     np.testing.assert_allclose(_np(_policy_apply(algo)(pp, jnp.asarray(obs), None)), mode, rtol=1e-5, atol=1e-6)
     noisy = _np(_policy_apply(algo)(pp, jnp.asarray(obs), jax.random.PRNGKey(2)))
     assert not np.allclose(noisy, mode, atol=1e-3)
@@ -312,28 +318,16 @@ def test_training_evaluation_acts_with_iql_and_bc_means():
     from cocoa_jax.train import _policy_apply
 
     obs = np.random.default_rng(1).normal(size=(4, 3)).astype(np.float32)
-
-    def trunk(p):
-        k, b = p["trunk"]["mlp"]["Linear_0"]["kernel"], p["trunk"]["mlp"]["Linear_0"]["bias"]
-        return np.maximum(obs @ _np(k) + _np(b), 0)
-
     for name, config, head in (("iql", algos.IQLConfig(net=TINY), "mu"), ("bc", algos.BCConfig(net=TINY), "out")):
         algo = algos.make_algorithm(name, 3, 2, config)
         pp = algo.policy_params(algo.init(jax.random.PRNGKey(3)))
-        p = pp.actor["params"]
-        want = np.tanh(trunk(p) @ _np(p[head]["kernel"]) + _np(p[head]["bias"]))
+        want = np.tanh(_head_np(pp.actor, head, _trunk_np(pp.actor, obs)))
         np.testing.assert_allclose(_np(_policy_apply(algo)(pp, jnp.asarray(obs), None)), want, rtol=1e-5, atol=1e-6)
         noisy = _np(_policy_apply(algo)(pp, jnp.asarray(obs), jax.random.PRNGKey(2)))  # a stochastic call
         if name == "iql":  # std exp(0) = 1 around the mean, clipped to the bounds
             assert not np.allclose(noisy, want, atol=1e-2) and np.abs(noisy).max() <= 1.0
         else:  # BC has no noise to add
             np.testing.assert_allclose(noisy, want, rtol=1e-5, atol=1e-6)
-
-
-def _value_np(params, x):
-    p = params["params"]
-    return _mlp_np([(_np(p["trunk"]["mlp"]["Linear_0"]["kernel"]), _np(p["trunk"]["mlp"]["Linear_0"]["bias"])),
-                    (_np(p["out"]["kernel"]), _np(p["out"]["bias"]))], x)[:, 0]
 
 
 def test_iql_step_by_hand_with_distinct_target_critics_and_terminals():
@@ -368,9 +362,8 @@ def test_iql_step_by_hand_with_distinct_target_critics_and_terminals():
                                rtol=1e-5)
 
     w = np.minimum(np.exp(3.0 * (q_min(st.critic_target) - _value_np(new.value.params, obs))), 100.0)
-    p = st.actor.params["params"]
-    h = np.maximum(obs @ _np(p["trunk"]["mlp"]["Linear_0"]["kernel"]) + _np(p["trunk"]["mlp"]["Linear_0"]["bias"]), 0)
-    mean, ls = np.tanh(h @ _np(p["mu"]["kernel"]) + _np(p["mu"]["bias"])), _np(p["log_std"])
+    mean = np.tanh(_head_np(st.actor.params, "mu", _trunk_np(st.actor.params, obs)))
+    ls = _np(st.actor.params["params"]["log_std"])
     logp = (-0.5 * ((act - mean) / np.exp(ls)) ** 2 - ls - 0.5 * math.log(2 * math.pi)).sum(-1)
     np.testing.assert_allclose(float(m["actor_loss"]), -np.mean(w * logp), rtol=1e-5)
 
@@ -383,9 +376,7 @@ def test_iql_step_by_hand_with_distinct_target_critics_and_terminals():
 def test_bc_mse_by_hand():
     config = algos.BCConfig(net=TINY)
     st, obs, act, m = _first_update(bc, config, 6, 2, 2, seed=2, reward=0.0)
-    p = st.actor.params["params"]
-    pred = _mlp_np([(_np(p["trunk"]["mlp"]["Linear_0"]["kernel"]), _np(p["trunk"]["mlp"]["Linear_0"]["bias"])),
-                    (_np(p["out"]["kernel"]), _np(p["out"]["bias"]))], obs, np.tanh)
+    pred = np.tanh(_head_np(st.actor.params, "out", _trunk_np(st.actor.params, obs)))
     np.testing.assert_allclose(float(m["actor_loss"]), np.mean((pred - act) ** 2), rtol=1e-5)
 
 
