@@ -189,22 +189,25 @@ def test_run_defaults_follow_the_kit_scripts():
     with pytest.raises(ValueError, match="eval_episodes must be >= 1"):
         TrainConfig(algo="bc", eval_episodes=0)
     # the CLI leaves them to the config unless given
-    code = ("from absl import flags; from experiments import train as t; flags.FLAGS(['x', '--workdir=w', {}]); "
-            "c = t.build_config(); print(c.epochs, c.eval_episodes)")
-    cases = (("'--algo=bc'", "200 20"), ("'--algo=cql'", "1000 10"), ("'--algo=bc', '--eval_episodes=4'", "200 4"))
+    cases = ((["--algo=bc"], "200 20"), (["--algo=cql"], "1000 10"), (["--algo=bc", "--eval_episodes=4"], "200 4"))
     for args, want in cases:
-        out = subprocess.run([sys.executable, "-c", code.format(args)], capture_output=True, text=True, check=True,
-                             cwd=REPO)
-        assert out.stdout.split() == want.split(), out.stderr
+        assert _cli_config(args, "c.epochs, c.eval_episodes") == want.split()
     # --layernorm switches LN on in the algorithm's own networks and changes nothing else
-    code = ("from absl import flags; from experiments import train as t; flags.FLAGS(['x', '--workdir=w', {}]); "
-            "n = t.build_config().algo_config().net_config(); print(n.layernorm, n.init, *n.hidden_dims)")
-    cases = (("'--algo=iql'", "False orthogonal 256 256"), ("'--algo=iql', '--layernorm'", "True orthogonal 256 256"),
-             ("'--algo=cql', '--layernorm'", "True torch 256 256 256"))
+    cases = ((["--algo=iql"], "False orthogonal 256 256"), (["--algo=iql", "--layernorm"], "True orthogonal 256 256"),
+             (["--algo=cql", "--layernorm"], "True torch 256 256 256"))
     for args, want in cases:
-        out = subprocess.run([sys.executable, "-c", code.format(args)], capture_output=True, text=True, check=True,
-                             cwd=REPO)
-        assert out.stdout.split() == want.split(), out.stderr
+        assert _cli_config(args, "n.layernorm, n.init, *n.hidden_dims") == want.split()
+
+
+def _cli_config(args: list[str], fields: str) -> list[str]:
+    """``print(fields)`` with ``c = experiments.train.build_config()`` under ``args`` and ``n`` its networks'
+    config, in a fresh process: experiments.train and experiments.train_behavior define clashing absl flags."""
+    code = ("from absl import flags; from experiments import train as t; "
+            f"flags.FLAGS(['x', '--workdir=w', *{args!r}]); "
+            f"c = t.build_config(); n = c.algo_config().net_config(); print({fields})")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
+    assert out.returncode == 0, out.stderr
+    return out.stdout.split()
 
 
 def test_only_iql_scales_the_rewards(hopper_file):
