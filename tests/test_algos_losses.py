@@ -60,10 +60,8 @@ def test_tanh_gaussian_log_prob_matches_kit_formula():
     key = jax.random.PRNGKey(3)
     a, logp = sac.sample_tanh_gaussian(TanhGaussian(mu, log_std), key)
     eps = _np(jax.random.normal(key, mu.shape))
-    mu_, ls = _np(mu), _np(log_std)
-    u = mu_ + np.exp(ls) * eps
-    kit = (-0.5 * eps**2 - ls - 0.5 * math.log(2 * math.pi)).sum(-1) - np.log(1 - np.tanh(u) ** 2 + 1e-6).sum(-1)
-    np.testing.assert_allclose(_np(a), np.tanh(u), rtol=1e-6)
+    a_kit, kit = _tanh_gaussian_np(_np(mu), _np(log_std), eps)
+    np.testing.assert_allclose(_np(a), a_kit, rtol=1e-6)
     np.testing.assert_allclose(_np(logp), kit, rtol=1e-5, atol=1e-5)
     # sample_shape prepends independent draws of the same distribution
     a_n, logp_n = sac.sample_tanh_gaussian(TanhGaussian(mu, log_std), key, (4,))
@@ -127,6 +125,18 @@ def _cql_fixture(b=2, n=3, obs_dim=2, act_dim=1):
 def _q_np(params, i, obs, act):
     obs_b = np.broadcast_to(obs, (*act.shape[:-1], obs.shape[-1]))
     return _mlp_np(_critic_layers(params, i), np.concatenate([obs_b, act], -1))[..., 0]
+
+
+def _q_min_np(params, obs, act):
+    """min over the two critics, as the Kit's targets and actor losses take it."""
+    return np.minimum(_q_np(params, 0, obs, act), _q_np(params, 1, obs, act))
+
+
+def _tanh_gaussian_np(mu, ls, eps):
+    """Kit tanh-Gaussian sample and log-prob (with its 1e-6 in the tanh correction) for draws ``eps``."""
+    u = mu + np.exp(ls) * eps
+    logp = (-0.5 * eps**2 - ls - 0.5 * math.log(2 * math.pi)).sum(-1) - np.log(1 - np.tanh(u) ** 2 + 1e-6).sum(-1)
+    return np.tanh(u), logp
 
 
 def _logsumexp(x, axis):
@@ -202,7 +212,7 @@ def test_iql_update_losses_by_hand():
     """With fresh nets the target critics equal the online ones; check L_V and the actor's weights by hand."""
     config = algos.IQLConfig(net=TINY)
     st, obs, act, m = _first_update(iql, config, 5, 2, 1, seed=1, reward=1.0)
-    q = np.minimum(_q_np(st.critic_target, 0, obs, act), _q_np(st.critic_target, 1, obs, act))
+    q = _q_min_np(st.critic_target, obs, act)
     u = q - _value_np(st.value.params, obs)
     np.testing.assert_allclose(float(m["value_loss"]), np.mean(np.where(u > 0, 0.7, 0.3) * u**2), rtol=1e-5)
     assert algos.IQLConfig(cocoa=True).expectile_value == 0.6
@@ -221,7 +231,7 @@ def test_iql_q_target_and_advantage_use_the_right_value_params(advantage_v):
     b = Batch(jnp.asarray(obs), jnp.asarray(act), jnp.asarray(r), jnp.asarray(next_obs), jnp.zeros(n))
     new, m = jax.jit(iql.make_update(config, act_dim))(st, b, jax.random.PRNGKey(0))
 
-    q = np.minimum(_q_np(st.critic_target, 0, obs, act), _q_np(st.critic_target, 1, obs, act))
+    q = _q_min_np(st.critic_target, obs, act)
     y = r + 0.99 * _value_np(new.value.params, next_obs)
     np.testing.assert_allclose(float(m["target_q_mean"]), np.mean(y), rtol=1e-5)
     v_adv = _value_np((new if advantage_v == "updated" else st).value.params, obs)
@@ -235,10 +245,7 @@ def test_iql_q_target_and_advantage_use_the_right_value_params(advantage_v):
 def _actor_np(params, obs, eps):
     """Kit tanh-Gaussian actor in numpy: (a, log π(a)) for standard-normal draws ``eps`` [..., B, act]."""
     h = _trunk_np(params, obs)
-    mu, ls = _head_np(params, "mu", h), np.clip(_head_np(params, "log_std", h), -5.0, 2.0)
-    u = mu + np.exp(ls) * eps
-    logp = (-0.5 * eps**2 - ls - 0.5 * math.log(2 * math.pi)).sum(-1) - np.log(1 - np.tanh(u) ** 2 + 1e-6).sum(-1)
-    return np.tanh(u), logp
+    return _tanh_gaussian_np(_head_np(params, "mu", h), np.clip(_head_np(params, "log_std", h), -5.0, 2.0), eps)
 
 
 @pytest.mark.parametrize("backup", ["deterministic", "entropy", "max_q"])
@@ -260,13 +267,12 @@ def test_cql_update_order_by_hand(backup):
     new, m = jax.jit(cql.make_update(config, act_dim))(st, b, key)
     _, k_pi, k_next, k_cql = jax.random.split(key, 4)
     k_cpi = jax.random.split(k_cql, 3)[0]
-    q_min = lambda crit, o, a: np.minimum(_q_np(crit, 0, o, a), _q_np(crit, 1, o, a))  # noqa: E731
 
     # actor: L = mean(α·log π − min Q) with α = 1 (log α = 0) and the critics before this step
     a, logp = _actor_np(st.actor.params, obs, _np(jax.random.normal(k_pi, (n, act_dim))))
-    np.testing.assert_allclose(float(m["actor_loss"]), np.mean(logp - q_min(st.critic.params, obs, a)),
+    np.testing.assert_allclose(float(m["actor_loss"]), np.mean(logp - _q_min_np(st.critic.params, obs, a)),
                                rtol=1e-5, atol=1e-6)
-    assert not np.isclose(float(m["actor_loss"]), np.mean(logp - q_min(new.critic.params, obs, a)), rtol=1e-5)
+    assert not np.isclose(float(m["actor_loss"]), np.mean(logp - _q_min_np(new.critic.params, obs, a)), rtol=1e-5)
     # α: Adam's first step moves log α by lr·sign(mean(log π + H)), here ±0.5
     log_alpha = 0.5 * np.sign(np.mean(logp - act_dim))
     np.testing.assert_allclose(float(new.alpha.params), log_alpha, rtol=1e-4)
@@ -278,7 +284,7 @@ def test_cql_update_order_by_hand(backup):
             q2 = np.stack([_q_np(st.critic_target, i, next_obs, a2).max(0) for i in range(2)]).min(0)
         else:
             a2, logp2 = _actor_np(actor_params, next_obs, _np(jax.random.normal(k_next, (n, act_dim))))
-            q2 = q_min(st.critic_target, next_obs, a2) - (0.0 if backup == "deterministic" else alpha * logp2)
+            q2 = _q_min_np(st.critic_target, next_obs, a2) - (0.0 if backup == "deterministic" else alpha * logp2)
         return np.mean(r + 0.99 * (1 - d) * q2)
 
     np.testing.assert_allclose(float(m["target_q_mean"]), target(new.actor.params, np.exp(log_alpha)), rtol=1e-5)
@@ -348,20 +354,17 @@ def test_iql_step_by_hand_with_distinct_target_critics_and_terminals():
     b = Batch(*(jnp.asarray(x) for x in (obs, act, r, next_obs, d)))
     new, m = jax.jit(iql.make_update(config, act_dim))(st, b, jax.random.PRNGKey(0))
 
-    def q_min(params):
-        return np.minimum(_q_np(params, 0, obs, act), _q_np(params, 1, obs, act))
-
     expectile = lambda u: np.mean(np.where(u > 0, 0.7, 0.3) * u**2)  # noqa: E731
-    v_old = _value_np(st.value.params, obs)
-    np.testing.assert_allclose(float(m["value_loss"]), expectile(q_min(st.critic_target) - v_old), rtol=1e-5)
-    assert not np.isclose(float(m["value_loss"]), expectile(q_min(st.critic.params) - v_old), rtol=1e-3)
+    v_old, q_target = _value_np(st.value.params, obs), _q_min_np(st.critic_target, obs, act)
+    np.testing.assert_allclose(float(m["value_loss"]), expectile(q_target - v_old), rtol=1e-5)
+    assert not np.isclose(float(m["value_loss"]), expectile(_q_min_np(st.critic.params, obs, act) - v_old), rtol=1e-3)
 
     y = r + 0.99 * (1 - d) * _value_np(new.value.params, next_obs)
     np.testing.assert_allclose(float(m["target_q_mean"]), y.mean(), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(float(m["q1_loss"]), np.mean((_q_np(st.critic.params, 0, obs, act) - y) ** 2),
                                rtol=1e-5)
 
-    w = np.minimum(np.exp(3.0 * (q_min(st.critic_target) - _value_np(new.value.params, obs))), 100.0)
+    w = np.minimum(np.exp(3.0 * (q_target - _value_np(new.value.params, obs))), 100.0)
     mean = np.tanh(_head_np(st.actor.params, "mu", _trunk_np(st.actor.params, obs)))
     ls = _np(st.actor.params["params"]["log_std"])
     logp = (-0.5 * ((act - mean) / np.exp(ls)) ** 2 - ls - 0.5 * math.log(2 * math.pi)).sum(-1)
