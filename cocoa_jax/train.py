@@ -168,7 +168,7 @@ def load_raw(cfg: TrainConfig) -> tuple[data_lib.RawDataset, str]:
     task = data_lib.parse_task(cfg.task)
     if cfg.dataset is not None:
         return data_lib.load_task(task, path=cfg.dataset), f"dataset file {cfg.dataset} (from --dataset)"
-    from cocoa_jax.datasets.registry import get_dataset
+    from cocoa_jax.datagen.registry import get_dataset
 
     path, source = get_dataset(task, size=cfg.dataset_size)
     return data_lib.load_task(task, path=path), source
@@ -706,7 +706,7 @@ def _eval_backend(cfg: TrainConfig) -> str:
 def _evaluator(cfg: TrainConfig, task: data_lib.Task, policy_apply):
     """``run_eval(policy_params, key, batch_ndim) -> (returns, scores)`` as numpy ``[*lead, E]``."""
     if _eval_backend(cfg) == "cpu":
-        from cocoa_jax.envs.cpu import evaluate_cpu
+        from cocoa_jax.evaluation.cpu import evaluate_cpu
 
         def run_cpu(pp, key, batch_ndim):
             out = evaluate_cpu(task.env_name, policy_apply, pp, key, cfg.eval_episodes,

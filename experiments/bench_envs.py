@@ -105,7 +105,7 @@ def cpu_eval_bench(name: str) -> dict:
     env = envs.make(name)
     params = make_params(env)
     t0 = time.perf_counter()
-    r = cpu.evaluate_cpu(name, evaluation.tanh_gaussian_mlp_apply, params, jax.random.key(1), FLAGS.episodes,
+    r = evaluation.evaluate_cpu(name, evaluation.tanh_gaussian_mlp_apply, params, jax.random.key(1), FLAGS.episodes,
                          FLAGS.eval_max_steps, batch_ndim=2, num_workers=FLAGS.cpu_workers,
                          terminate_when_unhealthy=False)
     dt = time.perf_counter() - t0

@@ -23,7 +23,7 @@ flags.DEFINE_integer("dataset_size", 20_000, "Transitions of the generated demo 
 
 def _dataset() -> tuple[str, pathlib.Path, str]:
     """The embedded default (hopper-medium) if its behaviour policy ships, else hopper-random."""
-    from cocoa_jax.datasets.registry import DEMO_TASK, get_dataset
+    from cocoa_jax.datagen.registry import DEMO_TASK, get_dataset
     from cocoa_jax.behavior.policy_io import PolicyNotShippedError
 
     try:

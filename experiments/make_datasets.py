@@ -3,7 +3,7 @@
   python -m experiments.make_datasets --envs=halfcheetah,hopper,walker2d \
       --kinds=random,medium,medium-replay,expert,medium-expert --out=datasets_out --workers=15
 
-Datasets go to --out (default: the cache, cocoa_jax.datasets.our_dataset_dir()); the summary table
+Datasets go to --out (default: the cache, cocoa_jax.datagen.our_dataset_dir()); the summary table
 (transitions, episodes, mean ± std normalised return; plus any local D4RL file's numbers) goes to
 <out>/dataset_table.json and <out>/dataset_table.md.
 """
@@ -34,13 +34,13 @@ flags.DEFINE_string("d4rl_dir", None, "folder of real D4RL files to summarise ne
 def _collect_workers() -> int:
     if FLAGS.workers > 1:  # datasets already run in pool workers, which may not start processes of their own
         return 1
-    from cocoa_jax.datasets.registry import default_workers
+    from cocoa_jax.datagen.registry import default_workers
 
     return default_workers(FLAGS.size) if FLAGS.collect_workers is None else FLAGS.collect_workers
 
 
 def _one(task):
-    from cocoa_jax.datasets import check_dataset, dataset_summary, get_dataset
+    from cocoa_jax.datagen import check_dataset, dataset_summary, get_dataset
 
     t0 = time.time()
     path, source = get_dataset(task, FLAGS.size, FLAGS.out, progress=FLAGS.workers == 1, seed=FLAGS.seed,
@@ -58,7 +58,7 @@ def _one(task):
 def main(_):
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     from cocoa_jax.data import find_d4rl_file
-    from cocoa_jax.datasets import dataset_summary, our_dataset_dir
+    from cocoa_jax.datagen import dataset_summary, our_dataset_dir
 
     tasks = [f"{e}-{k}-v2" for e in FLAGS.envs for k in FLAGS.kinds]
     if FLAGS.workers > 1:

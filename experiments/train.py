@@ -114,7 +114,7 @@ def main(argv):
 
     try:
         if cfg.dataset is None:  # a first-use generation collects in parallel here (a guarded __main__)
-            from cocoa_jax.datasets.registry import default_workers, get_dataset
+            from cocoa_jax.datagen.registry import default_workers, get_dataset
 
             get_dataset(cfg.task, size=cfg.dataset_size, workers=default_workers(cfg.dataset_size))
         summary = train(cfg, FLAGS.workdir, stop_after=FLAGS.stop_after, time_budget_s=FLAGS.time_budget_s)

@@ -140,7 +140,8 @@ def _const_policy(params, obs, key):
 
 def test_evaluate_cpu_matches_a_hand_rolled_gymnasium_loop():
     """The CPU path: same returns as stepping gymnasium's env by hand, in-process or in workers."""
-    from cocoa_jax.envs.cpu import evaluate_cpu, make_cpu
+    from cocoa_jax.envs.cpu import make_cpu
+    from cocoa_jax.evaluation.cpu import evaluate_cpu
 
     params = {"a": jnp.array([[0.3, -0.2, 0.5], [-0.4, 0.1, 0.0]])}  # 2 seeds
     key = jax.random.key(3)
@@ -166,7 +167,7 @@ def test_evaluate_cpu_matches_a_hand_rolled_gymnasium_loop():
 def test_per_policy_keys_make_each_policy_independent_of_its_batch():
     """Keys of the params' lead shape: a policy's episodes depend only on its own key (the trainer's
     (epoch, seed) keys), in MJX's evaluate and in the CPU evaluator, for resets and sampled actions."""
-    from cocoa_jax.envs.cpu import evaluate_cpu
+    from cocoa_jax.evaluation.cpu import evaluate_cpu
 
     env = WalkEnv(goal=1e9)
     speeds = jnp.arange(6.0).reshape(2, 3, 1) / 10

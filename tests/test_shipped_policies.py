@@ -14,8 +14,8 @@ import pytest
 from cocoa_jax import data
 from cocoa_jax.behavior import policy_io
 from cocoa_jax.data.tasks import normalized_score
-from cocoa_jax.datasets import check_dataset, get_dataset
-from cocoa_jax.datasets.collect import evaluate_cpu
+from cocoa_jax.datagen import check_dataset, get_dataset
+from cocoa_jax.datagen.collect import evaluate_cpu
 from cocoa_jax.envs import cpu
 
 SHIPPED = sorted(p.parent.name for p in policy_io.POLICY_DIR.glob("*/expert.json"))

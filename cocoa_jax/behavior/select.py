@@ -24,7 +24,7 @@ import numpy as np
 from cocoa_jax.behavior import policy_io
 from cocoa_jax.behavior.sac import read_log
 from cocoa_jax.data.tasks import normalized_score
-from cocoa_jax.datasets.collect import evaluate_cpu
+from cocoa_jax.datagen.collect import evaluate_cpu
 
 
 def _eval_one(args):

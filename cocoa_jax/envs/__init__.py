@@ -2,7 +2,7 @@
 
 Entry points: ``make(name, version=None, **EnvConfig overrides) -> Env`` (pure ``reset(key)`` /
 ``step(state, action)`` on one env; vmap for batches), ``termination_fn(env_name)`` for model
-rollouts, and ``make_cpu`` / ``cpu.evaluate_cpu`` for gymnasium's C envs.
+rollouts, and ``make_cpu`` for gymnasium's C envs (evaluated by ``cocoa_jax.evaluation.cpu``).
 """
 
 from cocoa_jax.envs.locomotion import (

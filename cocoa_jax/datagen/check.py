@@ -17,7 +17,7 @@ import numpy as np
 from cocoa_jax.data import load_d4rl_hdf5
 from cocoa_jax.data.d4rl import RawDataset
 from cocoa_jax.data.errors import DatasetError
-from cocoa_jax.datasets.collect import get_obs, make_cpu_env
+from cocoa_jax.datagen.collect import get_obs, make_cpu_env
 
 
 @dataclasses.dataclass(frozen=True)

@@ -6,10 +6,10 @@
 * :func:`check_dataset` — D4RL's replay check (stored qpos/qvel reproduce stored observations).
 """
 
-from cocoa_jax.datasets.collect import CollectConfig, collect, make_cpu_env, stitch
-from cocoa_jax.datasets.generate import DATASET_KINDS, dataset_summary, generate, generated_filename
-from cocoa_jax.datasets.check import ReplayCheck, check_dataset
-from cocoa_jax.datasets.registry import DEMO_SIZE, DEMO_TASK, get_dataset, our_dataset_dir
+from cocoa_jax.datagen.collect import CollectConfig, collect, make_cpu_env, stitch
+from cocoa_jax.datagen.generate import DATASET_KINDS, dataset_summary, generate, generated_filename
+from cocoa_jax.datagen.check import ReplayCheck, check_dataset
+from cocoa_jax.datagen.registry import DEMO_SIZE, DEMO_TASK, get_dataset, our_dataset_dir
 
 __all__ = [
     "DATASET_KINDS", "DEMO_SIZE", "DEMO_TASK", "CollectConfig", "ReplayCheck", "check_dataset", "collect",

@@ -20,7 +20,7 @@ from cocoa_jax.behavior.policy_io import GENERATOR_VERSION, PolicyNotShippedErro
 from cocoa_jax.data import write_d4rl_hdf5
 from cocoa_jax.data.errors import DatasetError
 from cocoa_jax.data.tasks import Task, normalized_score, parse_task
-from cocoa_jax.datasets.collect import CollectConfig, collect, stitch, to_d4rl_layout
+from cocoa_jax.datagen.collect import CollectConfig, collect, stitch, to_d4rl_layout
 
 DATASET_KINDS = ("random", "medium", "medium-replay", "expert", "medium-expert")
 DEFAULT_SIZE = 1_000_000

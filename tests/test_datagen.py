@@ -13,9 +13,9 @@ import pytest
 from cocoa_jax import data, networks
 from cocoa_jax.behavior import policy_io
 from cocoa_jax.data import DatasetError
-from cocoa_jax.datasets import check_dataset, collect, dataset_summary, generate, get_dataset, stitch
-from cocoa_jax.datasets.collect import CollectConfig
-from cocoa_jax.datasets.generate import replay_budgets
+from cocoa_jax.datagen import check_dataset, collect, dataset_summary, generate, get_dataset, stitch
+from cocoa_jax.datagen.collect import CollectConfig
+from cocoa_jax.datagen.generate import replay_budgets
 
 
 def _sha(path):
@@ -191,7 +191,7 @@ def test_get_dataset_resolution_and_cache(tmp_path, caplog):
 
 
 def test_our_dir_rule(monkeypatch, tmp_path):
-    from cocoa_jax.datasets import our_dataset_dir
+    from cocoa_jax.datagen import our_dataset_dir
 
     monkeypatch.delenv("COCOA_JAX_DATASET_DIR", raising=False)
     monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path))

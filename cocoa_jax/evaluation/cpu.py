@@ -1,0 +1,154 @@
+"""Policy evaluation on gymnasium's C MuJoCo envs, with the contract of ``evaluation.mjx.evaluate``.
+
+``evaluate_cpu`` runs the same ``policy_apply(params, obs, key)`` on ``N x E`` C envs
+(``cocoa_jax.envs.cpu.make_cpu``) spread over worker processes (one chunk of envs per process, stepped
+in lock-step; the policy runs batched in jax in the parent). Reset noise comes from gymnasium's own
+RNG seeded from ``key``, so episodes are statistically, not bitwise, the same as the MJX ones.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import multiprocessing as mp
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cocoa_jax.data.tasks import normalized_score
+from cocoa_jax.envs.cpu import make_cpu
+from cocoa_jax.envs.locomotion import parse_env_name
+from cocoa_jax.evaluation.mjx import _flatten_lead, flat_policy_keys  # shared params and key handling
+
+
+class _EnvChunk:
+    """A group of C envs stepped in lock-step; finished envs stay put (no autoreset)."""
+
+    def __init__(self, name, version, seeds, max_steps, terminate):
+        self.envs = [make_cpu(name, version, max_episode_steps=max_steps, terminate_when_unhealthy=terminate)
+                     for _ in seeds]
+        self.obs = np.stack([e.reset(seed=int(s))[0] for e, s in zip(self.envs, seeds)])
+        self.alive = np.ones(len(self.envs), bool)
+
+    def step(self, actions):
+        rew = np.zeros(len(self.envs))
+        done = ~self.alive
+        for i, e in enumerate(self.envs):
+            if self.alive[i]:
+                o, r, term, trunc, _ = e.step(actions[i])
+                self.obs[i], rew[i], done[i] = o, r, term or trunc
+        self.alive &= ~done
+        return self.obs, rew, done
+
+
+def _worker(conn, name, version, seeds, max_steps, terminate):
+    chunk = _EnvChunk(name, version, seeds, max_steps, terminate)
+    conn.send(chunk.obs)
+    while True:
+        actions = conn.recv()
+        if actions is None:
+            break
+        conn.send(chunk.step(actions))
+    conn.close()
+
+
+class _InProcess:
+    """A worker's pipe protocol without a process: for few envs, where starting workers (each
+    imports jax and mujoco, seconds apiece) costs more than stepping the envs here."""
+
+    def __init__(self, *args):
+        self._chunk = _EnvChunk(*args)
+        self._reply = self._chunk.obs
+
+    def send(self, actions):
+        if actions is not None:
+            self._reply = self._chunk.step(actions)
+
+    def recv(self):
+        return self._reply
+
+
+@functools.partial(jax.jit, static_argnames=("policy_apply", "deterministic", "per_policy"))
+def _batched_act(policy_apply, deterministic, flat, obs, key, t, per_policy=False):
+    """obs [N, E, obs_dim] -> actions [N, E, act_dim]; module-level so repeated evaluations reuse it.
+    ``per_policy``: ``key`` is ``[N]``, one per policy (as in ``evaluation.mjx.evaluate``)."""
+    n, e = obs.shape[:2]
+    if deterministic:
+        return jax.vmap(lambda p, o: jax.vmap(lambda oo: policy_apply(p, oo, None))(o))(flat, obs)
+    if per_policy:
+        keys = jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, t), e))(key)
+    else:
+        keys = jax.random.split(jax.random.fold_in(key, t), (n, e))
+    return jax.vmap(lambda p, o, k: jax.vmap(lambda oo, kk: policy_apply(p, oo, kk))(o, k))(flat, obs, keys)
+
+
+def evaluate_cpu(name: str, policy_apply, params, key: jax.Array, num_episodes: int,
+                 max_steps: int = 1000, *, version: str | None = None, batch_ndim: int = 1,
+                 deterministic: bool = True, num_workers: int | None = None,
+                 terminate_when_unhealthy: bool = True) -> dict:
+    """Same contract as ``evaluation.mjx.evaluate`` (one key, or one per policy) on gymnasium's C envs;
+    returns numpy arrays
+    ``returns``, ``lengths``, ``scores`` of shape ``[*lead, E]``.
+
+    ``num_workers``: worker processes; default all cores, or none (0: step every env in this
+    process) for at most 16 episodes."""
+    name, version = parse_env_name(name, version)
+    flat, lead = _flatten_lead(params, batch_ndim)
+    n, e = math.prod(lead), num_episodes
+    total = n * e
+    if num_workers is None:
+        num_workers = 0 if total <= 16 else (os.cpu_count() or 1)
+    num_workers = min(num_workers, total)
+    key, per_policy = flat_policy_keys(key, lead)
+    if per_policy:  # policy i's episodes depend only on its own key
+        seeds = np.asarray(jax.vmap(lambda k: jax.random.randint(k, (e,), 0, 2**31 - 1))(key)).reshape(total)
+    else:
+        seeds = np.asarray(jax.random.randint(key, (total,), 0, 2**31 - 1))
+    chunks = np.array_split(np.arange(total), max(num_workers, 1))
+
+    def act(obs, t):
+        return _batched_act(policy_apply, deterministic, flat, obs, key, t, per_policy)
+
+    pipes, procs = [], []
+    if num_workers == 0:
+        pipes.append(_InProcess(name, version, seeds, max_steps, terminate_when_unhealthy))
+    else:
+        ctx = mp.get_context("spawn")  # fork after jax initialised is unsafe
+        for c in chunks:
+            parent, child = ctx.Pipe()
+            p = ctx.Process(target=_worker, args=(child, name, version, seeds[c], max_steps, terminate_when_unhealthy),
+                            daemon=True)
+            p.start()
+            pipes.append(parent)
+            procs.append(p)
+    try:
+        obs = np.concatenate([p.recv() for p in pipes])
+        ret, length, alive = np.zeros(total), np.zeros(total, np.int32), np.ones(total, bool)
+        for t in range(max_steps):
+            a = np.asarray(act(jnp.asarray(obs.reshape(n, e, -1), jnp.float32), t)).reshape(total, -1)
+            if not np.all(np.isfinite(a[alive])):
+                raise ValueError(f"evaluate_cpu({name}): policy produced non-finite actions")
+            for p, c in zip(pipes, chunks):
+                p.send(a[c])
+            outs = [p.recv() for p in pipes]
+            obs = np.concatenate([o[0] for o in outs])
+            rew = np.concatenate([o[1] for o in outs])
+            done = np.concatenate([o[2] for o in outs])
+            ret += np.where(alive, rew, 0.0)
+            length += alive
+            alive &= ~done
+            if not alive.any():
+                break
+    finally:
+        for p in pipes:
+            try:
+                p.send(None)
+            except (BrokenPipeError, OSError):
+                pass
+        for p in procs:
+            p.join(timeout=10)
+    shape = lead + (e,)
+    ret = ret.reshape(shape)
+    return {"returns": ret, "lengths": length.reshape(shape), "scores": np.asarray(normalized_score(name, ret))}
