@@ -10,6 +10,7 @@ from flax import struct
 
 from cocoa_jax import networks
 from cocoa_jax.behavior import policy_io, sac, select
+from cocoa_jax.data import ring_push, ring_sample
 from cocoa_jax.run_io import CheckpointStore
 
 
@@ -51,13 +52,16 @@ def test_ring_buffer_wraps_and_overwrites_oldest():
         rows = {"obs": jnp.arange(start, start + 3.0)[:, None], "action": jnp.zeros((3, 1)),
                 "reward": jnp.arange(start, start + 3.0), "next_obs": jnp.zeros((3, 1)), "mask": jnp.ones(3),
                 "policy_id": jnp.full(3, start, jnp.int32)}
-        buf = sac.buffer_push(buf, rows)
+        buf = ring_push(buf, rows)
     # 9 rows into capacity 5: rows 4..8 remain; 5,6,7,8 overwrote positions 0..3, position 4 holds row 4.
-    np.testing.assert_array_equal(np.asarray(buf.reward), [5, 6, 7, 8, 4])
+    np.testing.assert_array_equal(np.asarray(buf.data["reward"]), [5, 6, 7, 8, 4])
     assert int(buf.ptr) == 9 % 5 and int(buf.size) == 5
     np.testing.assert_array_equal(sac.buffer_histogram(buf, 7)[[1 + 3, 1 + 6]], [2, 3])  # ids 3: rows 4,5; 6: 6-8
-    batch = sac.buffer_sample(buf, jax.random.key(0), 64)
+    batch = ring_sample(buf, jax.random.key(0), 64)
     assert set(np.asarray(batch["reward"]).tolist()) <= {4.0, 5.0, 6.0, 7.0, 8.0}
+    # before the buffer is full only the filled rows count (the empty slots are zeros, not warm-up rows)
+    part = ring_push(sac.buffer_init(5, 1, 1), jax.tree.map(lambda x: x[:2], rows))
+    np.testing.assert_array_equal(sac.buffer_histogram(part, 7), [0, 0, 0, 0, 0, 0, 0, 2])
 
 
 def test_bootstrap_mask_truncation_vs_termination():

@@ -4,6 +4,9 @@ rlkit-like (d4rl.md §1, §7; offlinerlkit.md §1.3-1.4): 2x256 ReLU actor and t
 tanh-Gaussian actor (``networks.TanhGaussianActor``), auto-entropy with target ``-act_dim``, Adam 3e-4,
 gamma 0.99, tau 0.005, batch 256, uniform random actions for the first ``random_steps`` env steps.
 Update order per step: critics -> actor -> alpha -> Polyak (as the Kit's SACPolicy).
+The shared pieces (train states and Adam steps, tanh-Gaussian sampling, critic minimum, actor and
+alpha losses, Polyak) are ``algos.common`` / ``algos.sac_common``'s; the replay buffer is a
+``cocoa_jax.data`` ring buffer of transition rows.
 
 Structure (style.md §2.8-2.9): one compiled program per checkpoint interval ("chunk"), a
 ``lax.scan`` over vector env steps, each followed by a ``lax.scan`` of ``updates_per_step`` SAC
@@ -28,13 +31,22 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from flax import struct
-from flax.training.train_state import TrainState
 
 from cocoa_jax import envs as envs_lib
 from cocoa_jax import networks
+from cocoa_jax.algos.common import TrainState, adam, init_train_state, sgd_step
+from cocoa_jax.algos.sac_common import (
+    alpha_value,
+    init_alpha,
+    min_q,
+    polyak,
+    sac_actor_loss,
+    sample_tanh_gaussian,
+    update_alpha,
+)
 from cocoa_jax.behavior import policy_io
+from cocoa_jax.data.ring import RingBuffer, ring_init, ring_push, ring_sample
 from cocoa_jax.run_io import CheckpointStore, atomic_write_text, config_diff
 
 Array = jax.Array
@@ -92,50 +104,23 @@ class SACConfig:
 
 
 # --------------------------------------------------------------------------------------------------
-# Replay buffer: fixed-capacity arrays, ring pointer
+# Replay buffer: a ring buffer of transition rows (cocoa_jax.data.ring)
 # --------------------------------------------------------------------------------------------------
 
 
-@struct.dataclass
-class Buffer:
-    obs: Array  # [C, obs_dim]
-    action: Array  # [C, act_dim]
-    reward: Array  # [C]
-    next_obs: Array  # [C, obs_dim]
-    mask: Array  # [C] 1 - terminated: bootstrap through truncation, not termination
-    policy_id: Array  # [C] int32 checkpoint that produced the row (-1 random warm-up)
-    ptr: Array  # [] int32 next write position
-    size: Array  # [] int32 rows filled
-
-    @property
-    def capacity(self) -> int:
-        return self.reward.shape[0]
+def buffer_init(capacity: int, obs_dim: int, act_dim: int) -> RingBuffer:
+    """Rows: obs, action, reward, next_obs, mask (1 - terminated: bootstrap through truncation, not
+    termination) and policy_id (int32 checkpoint that produced the row, -1 = random warm-up)."""
+    f32 = lambda *shape: jax.ShapeDtypeStruct(shape, jnp.float32)
+    row = {"obs": f32(obs_dim), "action": f32(act_dim), "reward": f32(), "next_obs": f32(obs_dim),
+           "mask": f32(), "policy_id": jax.ShapeDtypeStruct((), jnp.int32)}
+    return ring_init(row, capacity)
 
 
-def buffer_init(capacity: int, obs_dim: int, act_dim: int) -> Buffer:
-    f = jnp.float32
-    return Buffer(jnp.zeros((capacity, obs_dim), f), jnp.zeros((capacity, act_dim), f), jnp.zeros(capacity, f),
-                  jnp.zeros((capacity, obs_dim), f), jnp.zeros(capacity, f), jnp.full(capacity, -2, jnp.int32),
-                  jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
-
-
-def buffer_push(buf: Buffer, rows: dict[str, Array]) -> Buffer:
-    """Write n rows at the ring pointer, wrapping and overwriting the oldest."""
-    n = rows["reward"].shape[0]
-    idx = (buf.ptr + jnp.arange(n)) % buf.capacity
-    new = {k: getattr(buf, k).at[idx].set(v.astype(getattr(buf, k).dtype)) for k, v in rows.items()}
-    return buf.replace(**new, ptr=(buf.ptr + n) % buf.capacity, size=jnp.minimum(buf.size + n, buf.capacity))
-
-
-def buffer_sample(buf: Buffer, key: Array, batch_size: int) -> dict[str, Array]:
-    idx = jax.random.randint(key, (batch_size,), 0, buf.size)
-    return {k: getattr(buf, k)[idx] for k in ("obs", "action", "reward", "next_obs", "mask")}
-
-
-def buffer_histogram(buf: Buffer, num_policies: int) -> np.ndarray:
+def buffer_histogram(buf: RingBuffer, num_policies: int) -> np.ndarray:
     """Rows held per producing checkpoint: index 0 = random warm-up, i + 1 = checkpoint i."""
-    valid = jnp.arange(buf.capacity) < buf.size
-    ids = jnp.where(valid, buf.policy_id + 1, 0)
+    valid = buf.filled()
+    ids = jnp.where(valid, buf.data["policy_id"] + 1, 0)
     return np.asarray(jnp.bincount(ids, weights=valid.astype(jnp.int32), length=num_policies + 1)).astype(np.int64)
 
 
@@ -160,7 +145,7 @@ class Learner:
     actor: TrainState
     critic: TrainState
     critic_target: Any
-    alpha: TrainState  # params: {'log_alpha': scalar}, starts at 0 (alpha = 1)
+    alpha: TrainState  # params: log alpha (scalar), starts at 0 (alpha = 1)
 
 
 @struct.dataclass
@@ -168,61 +153,58 @@ class RunState:
     learner: Learner
     env_state: envs_lib.State  # batched [num_envs]
     ep_return: Array  # [num_envs] running return of the current training episode
-    buffer: Buffer
+    buffer: RingBuffer
 
 
 def init_learner(cfg: SACConfig, nets: SACNets, obs_dim: int, act_dim: int, key: Array) -> Learner:
     k_a, k_c = jax.random.split(key)
     obs, act = jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
-    actor_p = nets.actor.init(k_a, obs)
     critic_p = nets.critic.init(k_c, obs, act)
-    return Learner(
-        actor=TrainState.create(apply_fn=nets.actor.apply, params=actor_p, tx=optax.adam(cfg.actor_lr)),
-        critic=TrainState.create(apply_fn=nets.critic.apply, params=critic_p, tx=optax.adam(cfg.critic_lr)),
-        critic_target=critic_p,
-        alpha=TrainState.create(apply_fn=None, params={"log_alpha": jnp.zeros((), jnp.float32)},
-                               tx=optax.adam(cfg.alpha_lr)),
-    )
+    return Learner(actor=init_train_state(nets.actor.init(k_a, obs), adam(cfg.actor_lr)),
+                   critic=init_train_state(critic_p, adam(cfg.critic_lr)), critic_target=critic_p,
+                   alpha=init_alpha(cfg.alpha_lr)[0])
 
 
-def critic_loss(critic_p, learner: Learner, batch, key, cfg: SACConfig):
-    """mean over critics of mean((Q_j(s,a) - y)^2), y = r + gamma * mask * (min_j Qbar_j(s',a') - alpha log pi)."""
-    dist = learner.actor.apply_fn(learner.actor.params, batch["next_obs"])
-    a2, logp2 = dist.sample_and_log_prob(key)
-    q_next = learner.critic.apply_fn(learner.critic_target, batch["next_obs"], a2).min(0)
-    alpha = jnp.exp(learner.alpha.params["log_alpha"])
-    y = jax.lax.stop_gradient(batch["reward"] + cfg.gamma * batch["mask"] * (q_next - alpha * logp2))
-    q = learner.critic.apply_fn(critic_p, batch["obs"], batch["action"])
-    loss = jnp.mean(jnp.square(q - y)) * q.shape[0]  # sum over critics of their MSE
+def critic_loss(critic_p, nets: SACNets, learner: Learner, batch, key, gamma: float):
+    """sum over critics of mean((Q_j(s,a) - y)^2), y = r + gamma * mask * (min_j Qbar_j(s',a') - alpha log pi).
+
+    Local (CQL's TD loss has no entropy term and reduces per critic first): this reduction keeps the
+    trained behaviour runs' numerics."""
+    a2, logp2 = sample_tanh_gaussian(nets.actor.apply(learner.actor.params, batch["next_obs"]), key)
+    q_next = min_q(nets.critic.apply(learner.critic_target, batch["next_obs"], a2))
+    alpha = alpha_value(learner.alpha.params, clamp=False)
+    y = jax.lax.stop_gradient(batch["reward"] + gamma * batch["mask"] * (q_next - alpha * logp2))
+    q = nets.critic.apply(critic_p, batch["obs"], batch["action"])
+    loss = jnp.mean(jnp.square(q - y)) * q.shape[0]
     return loss, {"critic_loss": loss, "q": q.mean()}
 
 
-def actor_loss(actor_p, learner: Learner, batch, key):
-    dist = learner.actor.apply_fn(actor_p, batch["obs"])
-    a, logp = dist.sample_and_log_prob(key)
-    q = learner.critic.apply_fn(learner.critic.params, batch["obs"], a).min(0)
-    alpha = jnp.exp(learner.alpha.params["log_alpha"])
-    loss = jnp.mean(alpha * logp - q)
-    return loss, {"actor_loss": loss, "entropy": -logp.mean(), "logp": logp}
+def actor_loss(actor_p, nets: SACNets, learner: Learner, batch, key):
+    """L_pi with the freshly updated critics; aux: (log pi for the alpha step, metrics)."""
+    a, logp = sample_tanh_gaussian(nets.actor.apply(actor_p, batch["obs"]), key)
+    q = min_q(nets.critic.apply(learner.critic.params, batch["obs"], a))
+    loss = sac_actor_loss(alpha_value(learner.alpha.params, clamp=False), logp, q)
+    return loss, (logp, {"actor_loss": loss, "entropy": -logp.mean()})
 
 
-def alpha_loss(alpha_p, logp, target_entropy: float):
-    """L = -mean(log_alpha * (log pi + H_target)), log pi detached."""
-    log_alpha = alpha_p["log_alpha"]
-    loss = -jnp.mean(log_alpha * jax.lax.stop_gradient(logp + target_entropy))
-    return loss, {"alpha_loss": loss, "alpha": jnp.exp(log_alpha)}
+def make_sac_update(cfg: SACConfig, nets: SACNets, act_dim: int) -> Callable:
+    """``update(learner, batch, key) -> (learner, metrics)``: critics -> actor -> alpha -> Polyak, as the
+    Kit's SACPolicy, with alpha = exp(log alpha) unclamped and target entropy -act_dim by default."""
+    target_entropy = float(-act_dim if cfg.target_entropy is None else cfg.target_entropy)
+    tx_actor, tx_critic, tx_alpha = adam(cfg.actor_lr), adam(cfg.critic_lr), adam(cfg.alpha_lr)
 
+    def update(learner: Learner, batch, key):
+        k_c, k_a = jax.random.split(key)
+        critic, m_c = sgd_step(learner.critic, tx_critic, critic_loss, nets, learner, batch, k_c, cfg.gamma)
+        learner = learner.replace(critic=critic)
+        actor, (logp, m_a) = sgd_step(learner.actor, tx_actor, actor_loss, nets, learner, batch, k_a)
+        alpha, m_t = update_alpha(learner.alpha, tx_alpha, logp, target_entropy)
+        m_t["alpha"] = alpha_value(learner.alpha.params, clamp=False)  # the alpha this step used
+        learner = learner.replace(actor=actor, alpha=alpha,
+                                  critic_target=polyak(learner.critic_target, critic.params, cfg.tau))
+        return learner, m_c | m_a | m_t
 
-def sac_update(learner: Learner, batch, key, cfg: SACConfig, target_entropy: float):
-    k_c, k_a = jax.random.split(key)
-    g, m_c = jax.grad(critic_loss, has_aux=True)(learner.critic.params, learner, batch, k_c, cfg)
-    learner = learner.replace(critic=learner.critic.apply_gradients(grads=g))
-    g, m_a = jax.grad(actor_loss, has_aux=True)(learner.actor.params, learner, batch, k_a)
-    learner = learner.replace(actor=learner.actor.apply_gradients(grads=g))
-    g, m_t = jax.grad(alpha_loss, has_aux=True)(learner.alpha.params, m_a.pop("logp"), target_entropy)
-    learner = learner.replace(alpha=learner.alpha.apply_gradients(grads=g))
-    target = optax.incremental_update(learner.critic.params, learner.critic_target, cfg.tau)
-    return learner.replace(critic_target=target), m_c | m_a | m_t
+    return update
 
 
 # --------------------------------------------------------------------------------------------------
@@ -249,32 +231,36 @@ def make_chunk(cfg: SACConfig, env: envs_lib.Env, nets: SACNets, steps: int, lea
     """``chunk(run, key, policy_id) -> (run, metrics)``: ``steps`` vector env steps, each followed by
     ``updates_per_step`` SAC updates if ``learn`` (else uniform random actions, no updates)."""
     act_dim = env.action_size
-    target_entropy = float(-act_dim if cfg.target_entropy is None else cfg.target_entropy)
     v_step = jax.vmap(env_step, in_axes=(None, 0, 0, 0))
+    update = make_sac_update(cfg, nets, act_dim)
+
+    def act(run: RunState, key):
+        obs = run.env_state.obs
+        if learn:
+            return sample_tanh_gaussian(nets.actor.apply(run.learner.actor.params, obs), key)[0]
+        return jax.random.uniform(key, (obs.shape[0], act_dim), minval=-1.0, maxval=1.0)
+
+    def updates(learner: Learner, buffer: RingBuffer, key):
+        def one(learner, k):
+            k_b, k_u = jax.random.split(k)
+            return update(learner, ring_sample(buffer, k_b, cfg.batch_size), k_u)
+
+        learner, m = jax.lax.scan(one, learner, jax.random.split(key, cfg.updates_per_step))
+        return learner, jax.tree.map(jnp.mean, m)
 
     def vec_step(carry, key):
         run, policy_id = carry
         k_act, k_reset, k_upd = jax.random.split(key, 3)
-        obs = run.env_state.obs
-        if learn:
-            action, _ = nets.actor.apply(run.learner.actor.params, obs).sample_and_log_prob(k_act)
-        else:
-            action = jax.random.uniform(k_act, (obs.shape[0], act_dim), minval=-1.0, maxval=1.0)
-        env_state, trans, done, reward = v_step(env, run.env_state, action, jax.random.split(k_reset, obs.shape[0]))
-        trans["policy_id"] = jnp.full(obs.shape[0], policy_id, jnp.int32)
-        buffer = buffer_push(run.buffer, trans)
+        n = run.env_state.obs.shape[0]
+        env_state, trans, done, reward = v_step(env, run.env_state, act(run, k_act), jax.random.split(k_reset, n))
+        trans["policy_id"] = jnp.full(n, policy_id, jnp.int32)
         ep_return = run.ep_return + reward
-        finished = {"return_sum": jnp.sum(jnp.where(done, ep_return, 0.0)), "episodes": jnp.sum(done)}
-        run = run.replace(env_state=env_state, buffer=buffer, ep_return=jnp.where(done, 0.0, ep_return))
-        metrics = finished
-        if learn:
-            def one(learner, k):
-                k_b, k_u = jax.random.split(k)
-                return sac_update(learner, buffer_sample(run.buffer, k_b, cfg.batch_size), k_u, cfg, target_entropy)
-
-            learner, m = jax.lax.scan(one, run.learner, jax.random.split(k_upd, cfg.updates_per_step))
-            run = run.replace(learner=learner)
-            metrics = metrics | jax.tree.map(jnp.mean, m)
+        metrics = {"return_sum": jnp.sum(jnp.where(done, ep_return, 0.0)), "episodes": jnp.sum(done)}
+        run = run.replace(env_state=env_state, buffer=ring_push(run.buffer, trans),
+                          ep_return=jnp.where(done, 0.0, ep_return))
+        if learn:  # from the buffer including this step's rows
+            learner, m = updates(run.learner, run.buffer, k_upd)
+            run, metrics = run.replace(learner=learner), metrics | m
         return (run, policy_id), metrics
 
     def chunk(run: RunState, key: Array, policy_id: Array):
@@ -345,6 +331,76 @@ def save_checkpoint(out: pathlib.Path, index: int, step: int, actor_params, cfg:
                                         policy_io.policy_from_flax(actor_params), card)
 
 
+def _check_intervals(state_every: int, state_every_s: float | None) -> None:
+    if state_every < 1:
+        raise ValueError(f"state_every={state_every} must be >= 1 (chunks between resumable states)")
+    if state_every_s is not None and state_every_s < 0:
+        raise ValueError(f"state_every_s={state_every_s} must be >= 0 (seconds between resumable states)")
+
+
+def _start_or_resume(cfg: SACConfig, out: pathlib.Path, store: CheckpointStore,
+                     run: RunState) -> tuple[RunState, int, float, dict | None]:
+    """(run state, first checkpoint to compute, wall-clock so far, last log line kept): a fresh run writes
+    config and an empty log; a resumed one restores the newest state and cuts the log back to it."""
+    config_path, log_path = out / "config.json", out / "train_log.jsonl"
+    config_text = json.dumps(dataclasses.asdict(cfg), indent=1, sort_keys=True)
+    if store.latest_step() is None:
+        atomic_write_text(config_path, config_text)
+        atomic_write_text(log_path, "")
+        return run, 0, 0.0, None
+    # Config first: other shapes (buffer_size, num_envs) would otherwise fail inside orbax's restore.
+    previous = json.loads(config_path.read_text()) if config_path.exists() else {}
+    diff = config_diff(previous, json.loads(config_text))
+    if diff:
+        raise ValueError(f"{config_path}: the run in {out} was started with another SACConfig (differs in "
+                         f"{diff}); resume with the same settings or train into a new directory")
+    run, meta = store.restore_latest(run)
+    start = meta["checkpoint"] + 1
+    # Chunks after the restored state are recomputed, identically: their log lines go.
+    kept = [ln for ln in read_log(out) if ln["checkpoint"] < start] if log_path.exists() else []
+    atomic_write_text(log_path, "".join(json.dumps(ln) + "\n" for ln in kept))
+    logging.info("SAC %s: resumed after checkpoint %d (env step %d)", cfg.env, start - 1, meta["env_step"])
+    return run, start, meta["wall_s"], (kept[-1] if kept else None)
+
+
+def env_step_at(cfg: SACConfig, index: int) -> int:
+    """Env steps done when checkpoint ``index`` is taken (0: after the random warm-up)."""
+    return cfg.random_steps + index * cfg.checkpoint_every
+
+
+def make_recorder(cfg: SACConfig, out: pathlib.Path, evaluate: Callable | None, eval_key: Array) -> Callable:
+    """``record(run, index, metrics, t0) -> line``: save checkpoint ``index``'s actor and append its log
+    line (chunk metrics, mean return of the training episodes that ended in the chunk, optional MJX eval,
+    buffer provenance)."""
+    n_ckpt = cfg.num_chunks + 1
+
+    def record(run: RunState, index: int, metrics: dict, t0: float) -> dict:
+        params, step = run.learner.actor.params, env_step_at(cfg, index)
+        save_checkpoint(out, index, step, params, cfg)
+        line = {"checkpoint": index, "env_step": step, "wall_s": round(time.time() - t0, 2)}
+        line |= {k: float(v) for k, v in metrics.items()}
+        eps, ret_sum = line.pop("train_episodes", 0.0), line.pop("train_return_sum", 0.0)
+        line |= {"train_episodes": int(eps), "train_return": ret_sum / eps if eps else float("nan")}
+        if evaluate is not None and (index % cfg.eval_every == 0 or index == n_ckpt - 1):
+            sto, det = evaluate(params, jax.random.fold_in(eval_key, index))
+            line |= {"eval_stochastic_mean": float(sto.mean()), "eval_stochastic_std": float(sto.std()),
+                     "eval_deterministic_mean": float(det.mean())}
+        line["buffer_histogram"] = buffer_histogram(run.buffer, n_ckpt).tolist()
+        with (out / "train_log.jsonl").open("a") as f:
+            f.write(json.dumps(line) + "\n")
+        return line
+
+    return record
+
+
+def _state_due(index: int, end: int, state_every: int, state_every_s: float | None, since_save_s: float) -> bool:
+    if index >= end - 1:  # the call's last chunk: stop_after leaves the run resumable right here
+        return True
+    if state_every_s is not None:
+        return since_save_s >= state_every_s
+    return index % state_every == 0
+
+
 def train(cfg: SACConfig, out_dir: str | pathlib.Path, log_fn: Callable[[dict], None] | None = None,
           env: Any = None, *, state_every: int = 1, state_every_s: float | None = None,
           stop_after: int | None = None) -> dict:
@@ -365,89 +421,33 @@ def train(cfg: SACConfig, out_dir: str | pathlib.Path, log_fn: Callable[[dict], 
     uninterrupted one would (same backend). ``stop_after``: return after this many chunks of this call.
     """
     cfg.validate()
-    if state_every < 1:
-        raise ValueError(f"state_every={state_every} must be >= 1 (chunks between resumable states)")
-    if state_every_s is not None and state_every_s < 0:
-        raise ValueError(f"state_every_s={state_every_s} must be >= 0 (seconds between resumable states)")
+    _check_intervals(state_every, state_every_s)
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    config_path, config_text = out / "config.json", json.dumps(dataclasses.asdict(cfg), indent=1, sort_keys=True)
     # env: any object with reset(key)/step(state, a) on one env, obs_dim, action_size, max_episode_steps
     # and State fields obs/reward/done/terminated (tests pass a toy env); default: the MJX env of cfg.
     env = make_env(cfg) if env is None else env
     nets = make_nets(cfg, env.action_size)
-    key = jax.random.key(cfg.seed)
-    k_init, k_run, k_eval = jax.random.split(key, 3)
-    run = init_run(cfg, env, nets, k_init)
-    n_ckpt = cfg.num_chunks + 1
-    log_path = out / "train_log.jsonl"
-
+    k_init, k_run, k_eval = jax.random.split(jax.random.key(cfg.seed), 3)
     store = CheckpointStore(out / "state", max_to_keep=1)
-    start, wall_offset, line = 0, 0.0, None
-    if store.latest_step() is not None:
-        # Config first: other shapes (buffer_size, num_envs) would otherwise fail inside orbax's restore.
-        previous = json.loads(config_path.read_text()) if config_path.exists() else {}
-        diff = config_diff(previous, json.loads(config_text))
-        if diff:
-            raise ValueError(f"{config_path}: the run in {out} was started with another SACConfig (differs in "
-                             f"{diff}); resume with the same settings or train into a new directory")
-        run, meta = store.restore_latest(run)
-        start, wall_offset = meta["checkpoint"] + 1, meta["wall_s"]
-        # Cut the log back to the restored state: chunks after it are recomputed, identically.
-        kept = [ln for ln in read_log(out) if ln["checkpoint"] < start] if log_path.exists() else []
-        atomic_write_text(log_path, "".join(json.dumps(ln) + "\n" for ln in kept))
-        line = kept[-1] if kept else None
-        logging.info("SAC %s: resumed after checkpoint %d (env step %d)", cfg.env, start - 1, meta["env_step"])
-    else:
-        atomic_write_text(config_path, config_text)
-        atomic_write_text(log_path, "")
+    run, start, wall_offset, line = _start_or_resume(cfg, out, store, init_run(cfg, env, nets, k_init))
     warmup = make_chunk(cfg, env, nets, cfg.random_steps // cfg.num_envs, learn=False) if start == 0 else None
     chunk = make_chunk(cfg, env, nets, cfg.steps_per_chunk, learn=True)
     evaluate = make_mjx_evaluate(env, nets, cfg.eval_episodes) if cfg.eval_episodes > 0 else None
-    t0 = time.time() - wall_offset
-    first = max(start, 1)  # first learning chunk of this call (the warm-up is checkpoint 0)
-    end = n_ckpt if stop_after is None else min(n_ckpt, first + stop_after)
-    last_save = time.time()
-
-    def due(index: int) -> bool:
-        if index >= end - 1:  # the call's last chunk: stop_after leaves the run resumable right here
-            return True
-        if state_every_s is not None:
-            return time.time() - last_save >= state_every_s
-        return index % state_every == 0
-
-    def record(index: int, step: int, metrics: dict) -> dict:
-        nonlocal last_save
-        params = run.learner.actor.params
-        save_checkpoint(out, index, step, params, cfg)
-        line = {"checkpoint": index, "env_step": step, "wall_s": round(time.time() - t0, 2)}
-        line |= {k: float(v) for k, v in metrics.items()}
-        eps, ret_sum = line.pop("train_episodes", 0.0), line.pop("train_return_sum", 0.0)
-        line["train_episodes"] = int(eps)
-        line["train_return"] = ret_sum / eps if eps else float("nan")  # training episodes ended in the chunk
-        if evaluate is not None and (index % cfg.eval_every == 0 or index == n_ckpt - 1):
-            sto, det = evaluate(params, jax.random.fold_in(k_eval, index))
-            line |= {"eval_stochastic_mean": float(sto.mean()), "eval_stochastic_std": float(sto.std()),
-                     "eval_deterministic_mean": float(det.mean())}
-        line["buffer_histogram"] = buffer_histogram(run.buffer, n_ckpt).tolist()
-        with log_path.open("a") as f:
-            f.write(json.dumps(line) + "\n")
+    record = make_recorder(cfg, out, evaluate, k_eval)
+    n_ckpt = cfg.num_chunks + 1
+    end = n_ckpt if stop_after is None else min(n_ckpt, max(start, 1) + stop_after)  # the warm-up is extra
+    t0, last_save = time.time() - wall_offset, time.time()
+    for k in range(start, end):
+        # Chunk 0 is the warm-up; chunk k's rows are tagged with checkpoint k-1, whose params collected them.
+        run, m = (warmup if k == 0 else chunk)(run, jax.random.fold_in(k_run, k), jnp.int32(k - 1))
+        line = record(run, k, m, t0)
         if log_fn is not None:
             log_fn(line)
-        if due(index):
+        if _state_due(k, end, state_every, state_every_s, time.time() - last_save):
             # After the log line: a kill between the two only repeats this chunk on resume.
-            store.save(index, run, {"checkpoint": index, "env_step": step, "wall_s": line["wall_s"]})
+            store.save(k, run, {"checkpoint": k, "env_step": line["env_step"], "wall_s": line["wall_s"]})
             last_save = time.time()
-        return line
-
-    if start == 0:
-        run, m = warmup(run, jax.random.fold_in(k_run, 0), jnp.int32(-1))
-        line = record(0, cfg.random_steps, m)
-        start = 1
-    for k in range(start, end):
-        # Chunk k's rows are tagged with checkpoint k-1: the params that started collecting them.
-        run, m = chunk(run, jax.random.fold_in(k_run, k), jnp.int32(k - 1))
-        line = record(k, cfg.random_steps + k * cfg.checkpoint_every, m)
     return line
 
 

@@ -40,9 +40,16 @@ def to_device(t: Transitions, dtype=jnp.float32) -> Batch:
     )
 
 
+def uniform_rows(key: jax.Array, num_rows: int | jax.Array, batch_size: int) -> jax.Array:
+    """``batch_size`` row indices uniform in ``[0, num_rows)``, with replacement: the one sampler of datasets
+    and ring buffers. ``num_rows`` may be traced (a buffer's fill level); ``batch_size`` is static.
+    Default integer dtype (int32; int64 under x64), so the draws stay bitwise those of earlier runs."""
+    return jax.random.randint(key, (batch_size,), 0, num_rows)
+
+
 def sample(data: Batch, key: jax.Array, batch_size: int) -> Batch:
     """``batch_size`` rows drawn uniformly with replacement (jit-able; batch_size is static)."""
-    idx = jax.random.randint(key, (batch_size,), 0, data.observations.shape[0])
+    idx = uniform_rows(key, data.observations.shape[0], batch_size)
     return jax.tree.map(lambda x: jnp.take(x, idx, axis=0), data)
 
 
