@@ -27,8 +27,8 @@ Outputs
 * ``ValueNet`` (IQL V) -> V of shape ``batch``.
 
 Build them with :func:`make_actor`, :func:`make_critic`, :func:`make_value`, from a :class:`NetConfig`
-(``network_defaults(algo, cocoa)`` gives the reference sizes and initialisation per algorithm), or all of
-an algorithm's at once with ``make_networks(algo, act_dim, cocoa)``. "Alone" vs "+COCOA" is that one flag.
+(``network_defaults(algo, cocoa)`` gives the reference sizes and initialisation per algorithm; each
+algorithm in :mod:`cocoa_jax.algos` picks its actor kind and critics). "Alone" vs "+COCOA" is that one flag.
 
 Parameters of a ``CriticEnsemble`` carry a leading member axis (``params['params']['critics']``).
 The bilinear block's f and g are stacked the same way: ``...['bilinear']['fg']``, member 0 = f, 1 = g.
@@ -39,7 +39,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Any, Callable, Sequence
 
 import flax.linen as nn
 import jax
@@ -456,41 +456,6 @@ def make_critic(cfg: NetConfig, num_critics: int = 1) -> nn.Module:
 
 def make_value(cfg: NetConfig) -> nn.Module:
     return ValueNet(cfg)
-
-
-def actor_kind_for(algo: str) -> str:
-    """The reference actor head per algorithm."""
-    table = {"bc": "deterministic", "cql": "tanh_gaussian", "iql": "gaussian", "mopo": "tanh_gaussian",
-             "mobile": "tanh_gaussian"}
-    try:
-        return table[algo.lower()]
-    except KeyError:
-        raise ValueError(f"unknown algo {algo!r}: expected one of {sorted(table)}") from None
-
-
-class AlgoNetworks(NamedTuple):
-    """The modules of one algorithm; ``value`` is None except for IQL."""
-
-    config: NetConfig
-    actor: nn.Module
-    critic: nn.Module
-    value: nn.Module | None
-
-
-def make_networks(algo: str, act_dim: int, cocoa: bool, num_critics: int = 2, max_action: float = 1.0,
-                  config: NetConfig | None = None) -> AlgoNetworks:
-    """Reference networks for ``algo`` alone (``cocoa=False``) or +COCOA; ``config`` overrides the defaults.
-
-    BC has no critic (``critic`` is None as well).
-    """
-    cfg = config if config is not None else network_defaults(algo, cocoa)
-    if cfg.cocoa != cocoa:
-        raise ValueError(f"make_networks(cocoa={cocoa}) got a NetConfig with cocoa={cfg.cocoa}")
-    algo_l = algo.lower()
-    actor = make_actor(cfg, act_dim, actor_kind_for(algo_l), max_action)
-    critic = None if algo_l == "bc" else make_critic(cfg, num_critics)
-    value = make_value(cfg) if algo_l == "iql" else None
-    return AlgoNetworks(cfg, actor, critic, value)
 
 
 def count_params(params: Any) -> int:

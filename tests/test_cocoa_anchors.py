@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from cocoa_jax import chunks as C
 from cocoa_jax import dynamics as dyn
 from cocoa_jax import networks as N
 from cocoa_jax.cocoa import anchor_seeker as AS
@@ -157,6 +158,28 @@ def test_cached_anchors_match_on_the_fly_real_module(small_models):
     assert looped.obs.shape == caches.obs.shape == (2, n, 3)
     np.testing.assert_allclose(looped.obs, caches.obs, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(looped.next_obs, caches.next_obs, rtol=1e-6, atol=1e-6)
+
+
+def test_row_chunks_known_answer():
+    """The chunking under the dataset anchors and the reverse rollouts: 5 rows in chunks of 2."""
+    x = jnp.arange(10.0).reshape(5, 2)
+    assert (C.chunk_rows(5, 2), C.num_row_chunks(5, 2), C.num_row_chunks(5, 99), C.chunk_rows(0, 4)) == (2, 3, 1, 1)
+    chunks = C.split_row_chunks({"x": x, "y": x[:, 0]}, 2)
+    np.testing.assert_array_equal(chunks["x"], [[[0, 1], [2, 3]], [[4, 5], [6, 7]], [[8, 9], [8, 9]]])  # last row again
+    np.testing.assert_array_equal(chunks["y"], [[0, 2], [4, 6], [8, 8]])
+    # in one lax.map (under jit): outputs back in row order, the padded row dropped; pytrees in and out
+    out = jax.jit(lambda a, b: C.map_row_chunks(lambda c: {"s": c[0].sum(-1), "p": c[0][:, 1] * c[1]}, (a, b), 2))(
+        x, x[:, 0])
+    np.testing.assert_array_equal(out["s"], [1, 5, 9, 13, 17])
+    np.testing.assert_array_equal(out["p"], [0, 6, 20, 42, 72])
+    # the host loop: one call of one shape per chunk, a tick after each, rows on axis 1 under a seed axis
+    shapes, ticks = [], []
+    looped = C.loop_row_chunks(lambda c: shapes.append(c.shape) or jnp.stack([c, -c]), x, 2, lambda: ticks.append(1),
+                               row_axis=1)
+    np.testing.assert_array_equal(looped, np.stack([x, -x]))
+    assert shapes == [(2, 2)] * 3 and len(ticks) == 3
+    with pytest.raises(ValueError, match="one leading row count"):
+        C.split_row_chunks((x, x[:4]), 2)
 
 
 def test_cached_anchors_exact_on_toy():

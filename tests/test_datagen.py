@@ -15,7 +15,7 @@ from cocoa_jax.behavior import policy_io
 from cocoa_jax.data import DatasetError
 from cocoa_jax.datagen import check_dataset, collect, dataset_summary, generate, get_dataset, stitch
 from cocoa_jax.datagen.collect import CollectConfig
-from cocoa_jax.datagen.generate import replay_budgets
+from cocoa_jax.datagen.generate import load_replay_manifest, replay_budgets
 
 
 def _sha(path):
@@ -165,6 +165,18 @@ def test_medium_replay_from_manifest(tmp_path):
     assert np.std(lp[150:]) > 0
     assert raw.timeouts[[99, 149, 249, 299]].all()  # iteration cuts (100 steps) end in timeouts
     assert "replay_manifest" in raw.metadata and check_dataset(raw, "hopper").ok
+
+
+def test_recipe_files_missing_a_field_are_clear_errors(tmp_path):
+    # what select_and_ship writes always has these fields; a file without them is refused, not defaulted
+    (tmp_path / "hopper").mkdir()
+    (tmp_path / "hopper" / "replay.json").write_text(json.dumps({"segments": [{"policy": "random", "steps": 5}]}))
+    with pytest.raises(DatasetError, match="iteration_steps"):
+        load_replay_manifest("hopper", tmp_path)
+    card = json.loads(policy_io.PolicyCard(env="hopper", name="medium").to_json())
+    del card["hidden_dims"]
+    with pytest.raises(DatasetError, match="not a valid policy card.*hidden_dims"):
+        policy_io.PolicyCard.from_json(json.dumps(card), "medium.json")
 
 
 def test_get_dataset_resolution_and_cache(tmp_path, caplog):

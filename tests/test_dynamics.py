@@ -281,6 +281,10 @@ def test_save_load_round_trip_and_mismatch(tmp_path, trained):
     (tmp_path / "fwd" / "config.json").write_text(json.dumps(meta))
     with pytest.raises(dyn.CheckpointMismatchError, match=r"fwd/arrays.*shape"):
         dyn.load_model(tmp_path / "fwd")
+    del meta["num_seeds"]  # save_model always writes it: a file without it is refused, not defaulted
+    (tmp_path / "fwd" / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(dyn.CheckpointMismatchError, match=r"lacks \['num_seeds'\]"):
+        dyn.load_model(tmp_path / "fwd")
     with pytest.raises(FileNotFoundError, match="config.json"):
         dyn.load_model(tmp_path / "nothing")
 

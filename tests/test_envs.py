@@ -293,3 +293,16 @@ def test_cpu_path_checks_actions():
         e.step(np.array([0.0, np.inf, 0.0]))
     _, _, _, trunc, _ = e.step(np.array([2.0, -2.0, 0.5]))  # clipped to [-1, 1] (D4RL)
     assert e.unwrapped.data.ctrl.tolist() == [1.0, -1.0, 0.5]
+
+
+def test_cpu_env_is_the_bare_gymnasium_env():
+    # the dataset collection's env: no time limit, no checks, no clipping (it applies D4RL's rules itself)
+    e = envs.make_cpu_env("hopper")
+    assert e is e.unwrapped and e.spec.id == "Hopper-v4"
+    e.reset(seed=0)
+    e.step(np.array([2.0, -2.0, 0.5]))
+    assert e.data.ctrl.tolist() == [2.0, -2.0, 0.5]
+    e.close()
+    assert envs.make_cpu_env("walker2d", "v5").spec.id == "Walker2d-v5"
+    with pytest.raises(ValueError, match="unknown env 'ant'"):
+        envs.make_cpu_env("ant")

@@ -255,19 +255,44 @@ def test_gaussian_actor_and_value_and_ensemble():
     assert japply(det, jinit(det, obs), obs).shape == (5, 2)
 
 
-def test_make_networks_per_algo():
-    iql = N.make_networks("iql", act_dim=3, cocoa=True)
-    assert isinstance(iql.actor, N.GaussianActor) and iql.value is not None
-    assert iql.config.init == "orthogonal" and iql.critic.num_critics == 2
-    cql = N.make_networks("cql", act_dim=3, cocoa=False)
-    assert isinstance(cql.actor, N.TanhGaussianActor) and cql.value is None
-    bc = N.make_networks("bc", act_dim=3, cocoa=False)
-    assert isinstance(bc.actor, N.DeterministicActor) and bc.critic is None
-    obs, act = jnp.zeros((4, 5)), jnp.zeros((4, 3))
-    q = japply(cql.critic, jinit(cql.critic, obs, act), obs, act)  # plain ensemble, no anchor
-    assert q.shape == (2, 4)
+def _shapes(tree):
+    return jax.tree.map(lambda x: x.shape, tree)
+
+
+def _actor_shapes(cfg, kind, obs, anchor):
+    return _shapes(jax.eval_shape(N.make_actor(cfg, 3, kind).init, KEY, obs, anchor=anchor))
+
+
+def test_algorithms_build_their_reference_networks():
+    # Each algorithm's networks as cocoa_jax.algos builds them (from its config, inside init): the reference
+    # actor head, critics and V per algorithm. Shapes only (eval_shape): the structure is what differs.
+    from cocoa_jax import algos
+
+    obs, act = jnp.zeros((1, 5)), jnp.zeros((1, 3))
+    expected_kind = {"iql": "gaussian", "cql": "tanh_gaussian", "bc": "deterministic"}
+    states = {}
+    for name, cocoa in (("iql", True), ("cql", False), ("bc", False)):
+        alg = algos.make_algorithm(name, 5, 3, cocoa=cocoa)
+        cfg = alg.config.net_config()
+        assert cfg.cocoa == cocoa
+        state = states[name] = jax.eval_shape(alg.init, KEY)
+        anchor = obs if cocoa else None
+        got = _shapes(state.actor.params)
+        for kind in N.ACTOR_KINDS:  # the actor is that kind's module, and no other kind has its parameters
+            assert (got == _actor_shapes(cfg, kind, obs, anchor)) == (kind == expected_kind[name]), (name, kind)
+    iql_cfg, cql_cfg = algos.make_config("iql", cocoa=True).net_config(), algos.make_config("cql").net_config()
+    assert iql_cfg.init == "orthogonal"
+    critics = {name: N.make_critic(cfg, 2) for name, cfg in (("iql", iql_cfg), ("cql", cql_cfg))}
+    for name, anchor in (("iql", obs), ("cql", None)):  # a two-member ensemble each
+        want = jax.eval_shape(critics[name].init, KEY, obs, act, anchor)
+        assert _shapes(states[name].critic.params) == _shapes(want)
+    value = N.make_value(iql_cfg)
+    assert _shapes(states["iql"].value.params) == _shapes(jax.eval_shape(value.init, KEY, obs, anchor=obs))
+    assert not hasattr(states["cql"], "value") and not hasattr(states["bc"], "critic")
+    q_params = jax.tree.map(jnp.zeros_like, states["cql"].critic.params)
+    assert japply(critics["cql"], q_params, jnp.zeros((4, 5)), jnp.zeros((4, 3))).shape == (2, 4)  # no anchor
     with pytest.raises(ValueError, match="cocoa"):
-        N.make_networks("mopo", 3, cocoa=True, config=N.NetConfig(cocoa=False))
+        algos.make_config("iql", cocoa=True, net=N.NetConfig(cocoa=False))
 
 
 _BF16_SCRIPT = r"""

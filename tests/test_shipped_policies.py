@@ -13,9 +13,9 @@ import pytest
 
 from cocoa_jax import data
 from cocoa_jax.behavior import policy_io
+from cocoa_jax.behavior.returns import numpy_policy_returns
 from cocoa_jax.data.tasks import normalized_score
 from cocoa_jax.datagen import check_dataset, get_dataset
-from cocoa_jax.datagen.collect import evaluate_cpu
 from cocoa_jax.envs import cpu
 
 SHIPPED = sorted(p.parent.name for p in policy_io.POLICY_DIR.glob("*/expert.json"))
@@ -54,7 +54,7 @@ def test_cards_are_consistent(env):
 def test_expert_behaves_like_its_card(env):
     """300 C-MuJoCo steps with sampled actions earn at least half of the card's per-step return."""
     expert, card = policy_io.load_policy(env, "expert")
-    ret = evaluate_cpu(env, expert, episodes=2, seed=7, max_episode_steps=300)
+    ret = numpy_policy_returns(env, expert, episodes=2, seed=7, max_episode_steps=300)
     assert ret.mean() > 0.5 * 0.3 * card.eval_return_mean, (ret, card.eval_return_mean)
 
 

@@ -64,8 +64,10 @@ class PolicyCard:
     def from_json(cls, text: str, source: str = "<card>") -> "PolicyCard":
         try:
             d = json.loads(text)
-            d["hidden_dims"] = tuple(d.get("hidden_dims", (256, 256)))
+            d["hidden_dims"] = tuple(d["hidden_dims"])
             return cls(**d)
+        except KeyError as e:
+            raise DatasetError(f"{source}: not a valid policy card (no {e} field)") from None
         except (ValueError, TypeError) as e:
             raise DatasetError(f"{source}: not a valid policy card ({e})") from None
 

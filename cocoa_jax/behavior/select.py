@@ -22,16 +22,16 @@ import pathlib
 import numpy as np
 
 from cocoa_jax.behavior import policy_io
+from cocoa_jax.behavior.returns import numpy_policy_returns
 from cocoa_jax.behavior.sac import read_log
 from cocoa_jax.data.tasks import normalized_score
-from cocoa_jax.datagen.collect import evaluate_cpu
 
 
 def _eval_one(args):
     env, path, episodes, seed = args
     policy = policy_io.NumpyPolicy({k: v for k, v in np.load(path).items()})
-    sto = evaluate_cpu(env, policy, episodes, seed=seed)
-    det = evaluate_cpu(env, policy, max(1, episodes // 2), seed=seed, deterministic=True)
+    sto = numpy_policy_returns(env, policy, episodes, seed=seed)
+    det = numpy_policy_returns(env, policy, max(1, episodes // 2), seed=seed, deterministic=True)
     return float(sto.mean()), float(sto.std()), float(det.mean())
 
 

@@ -24,7 +24,6 @@ from cocoa_jax.cocoa.anchors import (
     anchor_rollout,
     heuristic_anchors,
     make_anchor_fn,
-    map_in_chunks,
     pairwise_deltas,
     precompute_dataset_anchors,
     seeds_dataset_anchors,

@@ -34,6 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from cocoa_jax.chunks import loop_row_chunks, map_row_chunks, num_row_chunks
+
 Array = jax.Array
 # (model, obs, act) -> (next_obs, reward): deterministic elite-mean step.
 StepFn = Callable[[Any, Array, Array], tuple[Array, Array]]
@@ -150,26 +152,6 @@ class DatasetAnchors:
 ANCHOR_CHUNK = 65536  # dataset rows per anchor call: bounds peak memory of the [rows, members, ...] rollout
 
 
-def _chunk_rows(n: int, chunk_size: int) -> int:
-    return max(1, min(chunk_size, n))
-
-
-def _row_chunks(x: Array, chunk_size: int) -> Array:
-    """``x`` as ``[n_chunks, c, ...]``, the last chunk padded with copies of the last row (rows are independent)."""
-    n = x.shape[0]
-    c = _chunk_rows(n, chunk_size)
-    n_chunks = -(-n // c)
-    pad = n_chunks * c - n
-    xp = jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)]) if pad else x
-    return xp.reshape(n_chunks, c, *x.shape[1:])
-
-
-def map_in_chunks(fn: Callable[[Array], Array], x: Array, chunk_size: int) -> Array:
-    """``fn`` over row chunks of ``x`` (sequential ``lax.map``), bounding peak memory; rows are independent."""
-    out = jax.lax.map(fn, _row_chunks(x, chunk_size))
-    return out.reshape(-1, *out.shape[2:])[:x.shape[0]]
-
-
 def precompute_dataset_anchors(anchor_fn: Callable, state: CocoaState, obs: Array, next_obs: Array,
                                chunk_size: int = ANCHOR_CHUNK) -> DatasetAnchors:
     """Anchors of all dataset s and s' once per run (pure; vmap over a seed axis of ``state``).
@@ -178,12 +160,12 @@ def precompute_dataset_anchors(anchor_fn: Callable, state: CocoaState, obs: Arra
     float rounding of differently-shaped matmuls (≤ ~1e-6 relative).
     """
     f = lambda x: anchor_fn(state, x)
-    return DatasetAnchors(map_in_chunks(f, obs, chunk_size), map_in_chunks(f, next_obs, chunk_size))
+    return DatasetAnchors(map_row_chunks(f, obs, chunk_size), map_row_chunks(f, next_obs, chunk_size))
 
 
 def seeds_dataset_anchors_calls(n: int, chunk_size: int = ANCHOR_CHUNK) -> int:
     """How many jitted calls :func:`seeds_dataset_anchors` makes for each of ``obs`` and ``next_obs``."""
-    return -(-n // _chunk_rows(n, chunk_size))
+    return num_row_chunks(n, chunk_size)
 
 
 def seeds_dataset_anchors(anchor_fn: Callable, states: CocoaState, obs: Array, next_obs: Array,
@@ -196,16 +178,8 @@ def seeds_dataset_anchors(anchor_fn: Callable, states: CocoaState, obs: Array, n
     float rounding of differently-fused kernels.
     """
     per_chunk = jax.jit(jax.vmap(anchor_fn, in_axes=(0, None)))
-    out = []
-    for rows in (obs, next_obs):
-        parts = []
-        for x in _row_chunks(rows, chunk_size):  # one compiled shape: the last chunk is padded
-            parts.append(per_chunk(states, x))
-            if on_chunk is not None:
-                jax.block_until_ready(parts[-1])
-                on_chunk()
-        out.append(jnp.concatenate(parts, axis=1)[:, :rows.shape[0]])
-    return DatasetAnchors(*out)
+    f = lambda x: per_chunk(states, x)  # [S, c, obs_dim]: the rows are on axis 1
+    return DatasetAnchors(*(loop_row_chunks(f, rows, chunk_size, on_chunk, row_axis=1) for rows in (obs, next_obs)))
 
 
 # --------------------------------------------------------------------------------------------------

@@ -32,6 +32,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from cocoa_jax.chunks import chunk_rows, num_row_chunks, split_row_chunks
+
 Array = jax.Array
 # (model, obs, act, key) -> (next_obs, reward, info); for the reverse model "next_obs" is the previous state.
 SampleFn = Callable[[Any, Array, Array, Array], tuple[Array, Array, Any]]
@@ -132,14 +134,14 @@ def generate_reverse_data(
             f"next_obs and actions must be [N, dim] (vmap for a seed axis), got {next_obs.shape}, {actions.shape}"
         )
     n = next_obs.shape[0]
-    L, c = cfg.rollout_length, min(cfg.chunk_size, n)
-    n_chunks = -(-n // c)
-    pad = n_chunks * c - n
+    if n == 0:
+        raise ValueError("generate_reverse_data needs at least one start state, got next_obs of 0 rows")
+    L, c, n_chunks = cfg.rollout_length, chunk_rows(n, cfg.chunk_size), num_row_chunks(n, cfg.chunk_size)
     k_dir, k_roll = jax.random.split(key)
     directions = actions[jax.random.randint(k_dir, (n,), 0, actions.shape[0])]
-    # pad to whole chunks by repeating the last row; padded rows are dropped below (static indices)
-    starts = jnp.concatenate([next_obs, jnp.repeat(next_obs[-1:], pad, 0)]).reshape(n_chunks, c, -1)
-    dirs = jnp.concatenate([directions, jnp.repeat(directions[-1:], pad, 0)]).reshape(n_chunks, c, -1)
+    # padded chunks (copies of the last row) whose rows are dropped below (static indices); each chunk
+    # has its own key, and its output stays chunk-major [C, L, c, ·] (the reference's write order)
+    starts, dirs = split_row_chunks((next_obs, directions), cfg.chunk_size)
     chunk_keys = jax.random.split(k_roll, n_chunks)
 
     out = jax.lax.map(lambda xs: reverse_trajectories(model, xs[0], xs[1], xs[2], cfg, sample_fn),

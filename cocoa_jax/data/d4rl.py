@@ -98,6 +98,93 @@ def _timeouts_by_counting(terminals: np.ndarray) -> np.ndarray:
     return timeouts
 
 
+def _read_file(path: pathlib.Path) -> dict[str, Any]:
+    """Every group and dataset of the file, or a DatasetError saying why it cannot be read."""
+    source = str(path)
+    if not path.is_file():
+        raise DatasetError(f"{source}: no such dataset file")
+    if path.stat().st_size == 0:
+        raise DatasetError(f"{source}: the file is empty (0 bytes); expected a D4RL HDF5 file")
+    try:
+        with h5py.File(path, "r") as f:
+            return _read_group(f)
+    except OSError as e:
+        raise DatasetError(
+            f"{source}: not a readable HDF5 file (truncated or corrupt?): {e}"
+        ) from None
+
+
+def _step_arrays(source: str, contents: dict[str, Any]) -> tuple[np.ndarray, ...]:
+    """The required per-step arrays ``(observations, actions, rewards, terminals)``, lengths checked."""
+    missing = [k for k in REQUIRED_KEYS if k not in contents]
+    if missing:
+        raise DatasetError(
+            f"{source}: missing key(s) {missing}; a D4RL file needs {list(REQUIRED_KEYS)} "
+            f"(found {sorted(contents)})"
+        )
+    obs = np.asarray(contents["observations"])
+    n = obs.shape[0] if obs.ndim else 0
+    if obs.ndim != 2 or n == 0:
+        raise DatasetError(
+            f"{source}: key 'observations' has shape {obs.shape}, expected (N, obs_dim) with N > 0"
+        )
+    actions = np.asarray(contents["actions"])
+    errors.check_length(source, "actions", actions, n)
+    rewards = errors.as_vector(source, "rewards", np.asarray(contents["rewards"]))
+    errors.check_length(source, "rewards", rewards, n)
+    terminals = errors.as_vector(source, "terminals", np.asarray(contents["terminals"])).astype(bool)
+    errors.check_length(source, "terminals", terminals, n)
+    return obs, actions, rewards, terminals
+
+
+def _timeouts(source: str, contents: dict[str, Any], terminals: np.ndarray) -> tuple[np.ndarray, bool]:
+    """``(timeouts, reconstructed)``: the file's, or D4RL's 1000-step counter for v0 files without them."""
+    if "timeouts" not in contents:
+        log.info("%s has no 'timeouts'; cutting episodes every %d steps as D4RL does", source,
+                 MAX_EPISODE_STEPS)
+        return _timeouts_by_counting(terminals), True
+    timeouts = errors.as_vector(source, "timeouts", np.asarray(contents["timeouts"])).astype(bool)
+    errors.check_length(source, "timeouts", timeouts, len(terminals))
+    return timeouts, False
+
+
+def _next_observations(source: str, contents: dict[str, Any], obs: np.ndarray) -> np.ndarray | None:
+    """The file's ``next_observations`` (None for v0 files without them), shaped like ``observations``."""
+    next_obs = contents.get("next_observations")
+    if next_obs is None:
+        return None
+    n = obs.shape[0]
+    next_obs = np.asarray(next_obs)
+    errors.check_length(source, "next_observations", next_obs, n)
+    if next_obs.shape[1:] != obs.shape[1:]:
+        raise DatasetError(
+            f"{source}: key 'next_observations' has shape {next_obs.shape}, expected "
+            f"{(n,) + obs.shape[1:]} (the shape of 'observations')"
+        )
+    return next_obs
+
+
+def _infos(source: str, contents: dict[str, Any], n: int) -> dict[str, np.ndarray]:
+    """The per-step arrays of the ``infos`` group (empty for v0 files without it), lengths checked."""
+    infos = contents.get("infos", {})
+    if not isinstance(infos, dict):
+        raise DatasetError(f"{source}: key 'infos' should be a group, found a dataset")
+    for key, value in infos.items():
+        if isinstance(value, np.ndarray) and value.ndim >= 1:
+            errors.check_length(source, f"infos/{key}", value, n)
+    return {k: v for k, v in infos.items() if isinstance(v, np.ndarray)}
+
+
+def _check_widths(source: str, obs: np.ndarray, actions: np.ndarray, env: str | EnvSpec | None) -> None:
+    """Observation and action widths of ``env`` when given (else actions must at least be (N, act_dim))."""
+    if env is not None:
+        spec = get_env_spec(env) if isinstance(env, str) else env
+        errors.check_width(source, "observations", obs, spec.obs_dim, spec, "observation")
+        errors.check_width(source, "actions", actions, spec.act_dim, spec, "action")
+    elif actions.ndim != 2:
+        raise DatasetError(f"{source}: key 'actions' has shape {actions.shape}, expected (N, act_dim)")
+
+
 def load_d4rl_hdf5(
     path: str | os.PathLike,
     env: str | EnvSpec | None = None,
@@ -117,78 +204,19 @@ def load_d4rl_hdf5(
     """
     path = pathlib.Path(path).expanduser()
     source = str(path)
-    if not path.is_file():
-        raise DatasetError(f"{source}: no such dataset file")
-    if path.stat().st_size == 0:
-        raise DatasetError(f"{source}: the file is empty (0 bytes); expected a D4RL HDF5 file")
-    try:
-        with h5py.File(path, "r") as f:
-            contents = _read_group(f)
-    except OSError as e:
-        raise DatasetError(
-            f"{source}: not a readable HDF5 file (truncated or corrupt?): {e}"
-        ) from None
-
-    missing = [k for k in REQUIRED_KEYS if k not in contents]
-    if missing:
-        raise DatasetError(
-            f"{source}: missing key(s) {missing}; a D4RL file needs {list(REQUIRED_KEYS)} "
-            f"(found {sorted(contents)})"
-        )
-    obs = np.asarray(contents["observations"])
-    n = obs.shape[0] if obs.ndim else 0
-    if obs.ndim != 2 or n == 0:
-        raise DatasetError(
-            f"{source}: key 'observations' has shape {obs.shape}, expected (N, obs_dim) with N > 0"
-        )
-    actions = np.asarray(contents["actions"])
-    errors.check_length(source, "actions", actions, n)
-    rewards = errors.as_vector(source, "rewards", np.asarray(contents["rewards"]))
-    errors.check_length(source, "rewards", rewards, n)
-    terminals = errors.as_vector(source, "terminals", np.asarray(contents["terminals"])).astype(bool)
-    errors.check_length(source, "terminals", terminals, n)
-
-    reconstructed = "timeouts" not in contents
-    if reconstructed:
-        log.info("%s has no 'timeouts'; cutting episodes every %d steps as D4RL does", source,
-                 MAX_EPISODE_STEPS)
-        timeouts = _timeouts_by_counting(terminals)
-    else:
-        timeouts = errors.as_vector(source, "timeouts", np.asarray(contents["timeouts"])).astype(bool)
-        errors.check_length(source, "timeouts", timeouts, n)
-
-    next_obs = contents.get("next_observations")
-    if next_obs is not None:
-        next_obs = np.asarray(next_obs)
-        errors.check_length(source, "next_observations", next_obs, n)
-        if next_obs.shape[1:] != obs.shape[1:]:
-            raise DatasetError(
-                f"{source}: key 'next_observations' has shape {next_obs.shape}, expected "
-                f"{(n,) + obs.shape[1:]} (the shape of 'observations')"
-            )
-
-    infos = contents.get("infos", {})
-    if not isinstance(infos, dict):
-        raise DatasetError(f"{source}: key 'infos' should be a group, found a dataset")
-    for key, value in infos.items():
-        if isinstance(value, np.ndarray) and value.ndim >= 1:
-            errors.check_length(source, f"infos/{key}", value, n)
-
-    if env is not None:
-        spec = get_env_spec(env) if isinstance(env, str) else env
-        errors.check_width(source, "observations", obs, spec.obs_dim, spec, "observation")
-        errors.check_width(source, "actions", actions, spec.act_dim, spec, "action")
-    elif actions.ndim != 2:
-        raise DatasetError(f"{source}: key 'actions' has shape {actions.shape}, expected (N, act_dim)")
-
+    contents = _read_file(path)
+    obs, actions, rewards, terminals = _step_arrays(source, contents)
+    timeouts, reconstructed = _timeouts(source, contents, terminals)
+    next_obs = _next_observations(source, contents, obs)
+    infos = _infos(source, contents, obs.shape[0])
+    _check_widths(source, obs, actions, env)
     if check_values:
         arrays = {"observations": obs, "actions": actions, "rewards": rewards}
         if next_obs is not None:
             arrays["next_observations"] = next_obs
-        arrays.update({f"infos/{k}": v for k, v in infos.items() if isinstance(v, np.ndarray)})
+        arrays.update({f"infos/{k}": v for k, v in infos.items()})
         for key, value in arrays.items():
             errors.check_finite(source, key, value)
-
     metadata = contents.get("metadata", {})
     return RawDataset(
         observations=obs,
@@ -197,7 +225,7 @@ def load_d4rl_hdf5(
         terminals=terminals,
         timeouts=timeouts,
         next_observations=next_obs,
-        infos={k: v for k, v in infos.items() if isinstance(v, np.ndarray)},
+        infos=infos,
         metadata=metadata if isinstance(metadata, dict) else {},
         source=source,
         timeouts_reconstructed=reconstructed,

@@ -17,7 +17,7 @@ import numpy as np
 from cocoa_jax.data import load_d4rl_hdf5
 from cocoa_jax.data.d4rl import RawDataset
 from cocoa_jax.data.errors import DatasetError
-from cocoa_jax.datagen.collect import get_obs, make_cpu_env
+from cocoa_jax.datagen.collect import get_obs
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,6 +74,8 @@ def check_dataset(
             raise DatasetError(f"{src}: no infos/{key}; the replay check needs the stored simulator state")
     env_name = _infer_env(raw, env)
     env_version = str(raw.metadata.get("env_version", version))
+    from cocoa_jax.envs.cpu import make_cpu_env  # lazy: gymnasium loads only for a check
+
     sim = make_cpu_env(env_name, env_version)
     n = len(raw)
     rows = np.arange(n) if max_rows is None or max_rows >= n else np.linspace(0, n - 1, max_rows).astype(int)

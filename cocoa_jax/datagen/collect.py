@@ -31,7 +31,6 @@ import numpy as np
 from cocoa_jax.behavior.policy_io import NumpyPolicy
 from cocoa_jax.data.tasks import get_env_spec
 
-GYM_IDS = {"halfcheetah": "HalfCheetah", "hopper": "Hopper", "walker2d": "Walker2d"}
 RANDOM = None  # the "policy" of uniform actions
 KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations",
         "qpos", "qvel", "action_log_probs")
@@ -49,16 +48,11 @@ class CollectConfig:
     max_episode_steps: int = 1000  # D4RL's max_path
 
 
-def make_cpu_env(env: str, version: str = "v4"):
-    """gymnasium's C MuJoCo env, unwrapped: we apply D4RL's time limit and clipping ourselves."""
-    import gymnasium as gym  # lazy: only the CPU collection path needs it
-    import warnings
+def _cpu_envs(cfg: CollectConfig) -> list:
+    """``cfg.num_envs`` bare C envs: collection applies D4RL's time limit and clipping itself."""
+    from cocoa_jax.envs.cpu import make_cpu_env  # lazy: gymnasium loads only where envs are stepped
 
-    if env not in GYM_IDS:
-        raise ValueError(f"unknown env {env!r}: expected one of {sorted(GYM_IDS)}")
-    with warnings.catch_warnings():  # v4 is "out of date" for gymnasium, but it is D4RL's math
-        warnings.simplefilter("ignore")
-        return gym.make(f"{GYM_IDS[env]}-{version}").unwrapped
+    return [make_cpu_env(cfg.env, cfg.version) for _ in range(cfg.num_envs)]
 
 
 def get_obs(env, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
@@ -240,7 +234,7 @@ def _collect_serial(cfg, policies, act_dim, num_transitions, budgets, progress) 
                 progress(len(done[prefix]))
             prefix += 1
 
-    envs = [make_cpu_env(cfg.env, cfg.version) for _ in range(cfg.num_envs)]
+    envs = _cpu_envs(cfg)
     try:
         _run_units(envs, cfg, policies, act_dim, next_unit, lambda: budgets is None and kept >= num_transitions,
                    finished)
@@ -258,7 +252,7 @@ CHUNK_ENVS_MULTIPLE = 4  # units per parallel chunk, in multiples of cfg.num_env
 
 def _worker_init(cfg: CollectConfig, policies, budgets) -> None:
     _WORKER.update(cfg=cfg, policies=policies, budgets=budgets, act_dim=get_env_spec(cfg.env).act_dim,
-                   envs=[make_cpu_env(cfg.env, cfg.version) for _ in range(cfg.num_envs)])
+                   envs=_cpu_envs(cfg))
 
 
 def _worker_chunk(indices: list[int]) -> list[dict[str, np.ndarray]]:
@@ -348,35 +342,3 @@ def from_raw(raw) -> dict[str, np.ndarray]:
            "terminals": raw.terminals, "timeouts": raw.timeouts, "next_observations": raw.next_observations}
     out.update({k: raw.infos[k] for k in ("qpos", "qvel", "action_log_probs")})
     return out
-
-
-def evaluate_cpu(env: str, policy: NumpyPolicy | None, episodes: int = 10, *, seed: int = 0,
-                 deterministic: bool = False, version: str = "v4", max_episode_steps: int = 1000) -> np.ndarray:
-    """Undiscounted returns of ``episodes`` episodes in C MuJoCo (sampled actions unless deterministic),
-    all episodes stepped together. ``policy=None``: uniform random actions (D4RL's REF_MIN recipe)."""
-    spec = get_env_spec(env)
-    sims = [make_cpu_env(env, version) for _ in range(episodes)]
-    rngs = [np.random.default_rng(np.random.SeedSequence([seed, 99, e])) for e in range(episodes)]
-    obs = np.stack([s.reset(seed=int(r.integers(2**31 - 1)))[0] for s, r in zip(sims, rngs)])
-    returns = np.zeros(episodes)
-    alive = np.ones(episodes, bool)
-    for _ in range(max_episode_steps):
-        idx = np.flatnonzero(alive)
-        if not len(idx):
-            break
-        if policy is None:
-            act = np.stack([rngs[i].uniform(-1.0, 1.0, spec.act_dim) for i in idx])
-        elif deterministic:
-            act = policy.mode(obs[idx])
-        else:
-            act = policy.sample(obs[idx], np.stack([rngs[i].standard_normal(spec.act_dim) for i in idx]))[0]
-        act = np.clip(act, -1.0, 1.0).astype(np.float32)
-        for j, i in enumerate(idx):
-            o2, r, term, _, _ = sims[i].step(act[j].astype(np.float64))
-            returns[i] += r
-            obs[i] = o2
-            if term:
-                alive[i] = False
-    for s in sims:
-        s.close()
-    return returns

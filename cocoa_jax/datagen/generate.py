@@ -49,6 +49,8 @@ def load_replay_manifest(env: str, policy_dir=None) -> dict:
     manifest = json.loads(path.read_text())
     if "segments" not in manifest or not manifest["segments"]:
         raise DatasetError(f"{path}: expected a non-empty 'segments' list")
+    if "iteration_steps" not in manifest:
+        raise DatasetError(f"{path}: expected 'iteration_steps' (steps per collection iteration)")
     return manifest
 
 
@@ -148,7 +150,7 @@ def build_arrays(
                 p, _ = policy_io.load_policy(env, s["policy"], policy_dir)
                 policies.append(p)
                 shas.append(p.sha256())
-        budgets = replay_budgets(segments, int(manifest.get("iteration_steps", 1000)), size)
+        budgets = replay_budgets(segments, int(manifest["iteration_steps"]), size)
         arrays = collect(cfg(kind), policies, budgets=budgets, progress=progress, workers=workers)
         _, medium_card = policy_io.load_policy(env, "medium", policy_dir)
         meta.update(algorithm="SAC", iteration=np.int32(medium_card.training_step),

@@ -7,7 +7,7 @@ Rule (also in DATASETS.md):
    for the default recipe (``size=None, seed=0``), and only if the file is not one of ours.
 2. Otherwise our file, in :func:`our_dataset_dir`: ``cache_dir`` if given, else
    ``$COCOA_JAX_DATASET_DIR``, else ``$D4RL_DATASET_DIR/cocoa_jax`` if ``$D4RL_DATASET_DIR`` is set,
-   else ``~/.cache/cocoa_jax/datagen``. It lives in its own folder, so it never overwrites or
+   else ``~/.cache/cocoa_jax/datasets``. It lives in its own folder, so it never overwrites or
    shadows a D4RL file, and carries ``metadata/generator = 'cocoa_jax'``.
 3. A cached file of ours is reused if its ``metadata/recipe`` matches what would be generated now
    (generator version, size, seed, policy weights); otherwise it is regenerated.
@@ -40,7 +40,7 @@ def our_dataset_dir(cache_dir: str | os.PathLike | None = None) -> pathlib.Path:
         return pathlib.Path(os.environ["COCOA_JAX_DATASET_DIR"]).expanduser()
     if os.environ.get("D4RL_DATASET_DIR"):
         return pathlib.Path(os.environ["D4RL_DATASET_DIR"]).expanduser() / "cocoa_jax"
-    return pathlib.Path("~/.cache/cocoa_jax/datagen").expanduser()
+    return pathlib.Path("~/.cache/cocoa_jax/datasets").expanduser()
 
 
 def _metadata_str(path: pathlib.Path, key: str) -> str | None:

@@ -24,6 +24,7 @@ from cocoa_jax.dynamics.ensemble import EnsembleConfig, EnsembleModel, EnsembleP
 FORMAT = "cocoa_jax.dynamics/1"
 _ARRAYS = "arrays"
 _CONFIG = "config.json"
+_META_KEYS = ("format", "config", "env_name", "num_seeds")
 
 
 class CheckpointMismatchError(ValueError):
@@ -85,6 +86,9 @@ def load_config(path: str | os.PathLike) -> tuple[EnsembleConfig, dict]:
     meta = json.loads(f.read_text())
     if meta.get("format") != FORMAT:
         raise CheckpointMismatchError(f"load_model: {f} has format {meta.get('format')!r}, expected {FORMAT!r}")
+    missing = [k for k in _META_KEYS if k not in meta]
+    if missing:
+        raise CheckpointMismatchError(f"load_model: {f} lacks {missing}; save_model writes {list(_META_KEYS)}")
     return EnsembleConfig.from_dict(meta["config"]), meta
 
 
@@ -100,7 +104,7 @@ def load_model(
     path = Path(path).absolute()
     config, meta = load_config(path)
     checks = [
-        ("env_name", env_name, meta.get("env_name")),
+        ("env_name", env_name, meta["env_name"]),
         ("obs_dim", obs_dim, config.obs_dim),
         ("act_dim", act_dim, config.act_dim),
         ("with_reward", with_reward, config.with_reward),
@@ -111,7 +115,7 @@ def load_model(
 
     tree = ocp.StandardCheckpointer().restore(path / _ARRAYS)
     expected = jax.eval_shape(lambda: _to_tree(init_model(jax.random.PRNGKey(0), config)))
-    lead = () if meta.get("num_seeds") is None else (int(meta["num_seeds"]),)
+    lead = () if meta["num_seeds"] is None else (int(meta["num_seeds"]),)
     exp_flat = jax.tree_util.tree_flatten_with_path(expected)[0]
     got_flat = {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
     for k, v in exp_flat:

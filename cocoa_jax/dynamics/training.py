@@ -319,6 +319,33 @@ def train_ensemble(
       train_loss, holdout_mse [E], improved [E], active), and timings compile_s (0 if ``compile_cached``:
       the compiled program is reused for the same config, dataset size and seed count), setup_s, train_s.
     """
+    inputs, targets = _training_data(config, data)
+    keys = _train_keys(key, num_seeds)
+    key_aval = jax.ShapeDtypeStruct(keys.shape, keys.dtype)
+
+    t0 = time.perf_counter()
+    cached = _compiled.cache_info().hits
+    init_c, epoch_c, fin_c = _compiled(config, inputs.shape[0], key_aval, num_seeds, scan_unroll)
+    timings = {"compile_s": time.perf_counter() - t0, "compile_cached": _compiled.cache_info().hits > cached}
+
+    t0 = time.perf_counter()
+    state = init_c(inputs, targets, keys)
+    jax.block_until_ready(state)
+    timings["setup_s"] = time.perf_counter() - t0
+
+    bar = _progress_bar(config, desc) if progress else None
+    t0 = time.perf_counter()
+    state, history = _epochs_to_early_stop(config, epoch_c, state, inputs, targets, progress_fn, bar)
+    model = fin_c(state)
+    jax.block_until_ready(model)
+    timings["train_s"] = time.perf_counter() - t0
+    if bar is not None:
+        bar.close()
+    return model, _train_info(state, model, history, timings)
+
+
+def _training_data(config: EnsembleConfig, data) -> tuple[Array, Array]:
+    """(inputs, targets) with room for a holdout and a training split."""
     inputs, targets = as_inputs_targets(config, data)
     n = inputs.shape[0]
     n_hold = holdout_size(config, n)
@@ -327,68 +354,59 @@ def train_ensemble(
             f"train_ensemble: {n} rows give a holdout of {n_hold} (holdout_ratio={config.holdout_ratio}, "
             f"max_holdout={config.max_holdout}); need at least one holdout and one training row"
         )
+    return inputs, targets
 
-    seeded = num_seeds is not None
+
+def _train_keys(key: Array, num_seeds: int | None) -> Array:
+    """Raw key data: ``[S]`` seed keys when seeded, else the one key."""
     if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):  # typed key -> raw key data, one compiled program for both
         key = jax.random.key_data(key)
-    if seeded:
-        keys = seed_keys(key, num_seeds, "train_ensemble")
-    elif key_batch_shape(key):
+    if num_seeds is not None:
+        return seed_keys(key, num_seeds, "train_ensemble")
+    if key_batch_shape(key):
         raise ValueError(f"train_ensemble: key must be one PRNG key, got keys of shape {key_batch_shape(key)}")
-    else:
-        keys = key
-    key_aval = jax.ShapeDtypeStruct(keys.shape, keys.dtype)
+    return key
 
-    t0 = time.perf_counter()
-    cached = _compiled.cache_info().hits
-    init_c, epoch_c, fin_c = _compiled(config, n, key_aval, num_seeds, scan_unroll)
-    compile_s = time.perf_counter() - t0
-    compile_cached = _compiled.cache_info().hits > cached
 
-    t0 = time.perf_counter()
-    state = init_c(inputs, targets, keys)
-    jax.block_until_ready(state)
-    setup_s = time.perf_counter() - t0
+def _progress_bar(config: EnsembleConfig, desc: str | None):
+    from tqdm.auto import tqdm
 
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
+    return tqdm(desc=desc or ("reverse dynamics" if not config.with_reward else "dynamics"), unit="epoch")
 
-        bar = tqdm(desc=desc or ("reverse dynamics" if not config.with_reward else "dynamics"), unit="epoch")
+
+def _epochs_to_early_stop(config: EnsembleConfig, epoch_c: Callable, state: TrainState, inputs: Array,
+                          targets: Array, progress_fn: Callable[[int, dict], None] | None, bar
+                          ) -> tuple[TrainState, list[dict]]:
+    """Run compiled epochs until every seed has stopped; returns the state and each epoch's metrics."""
     history = []
-    t0 = time.perf_counter()
     while True:
         state, metrics = epoch_c(state, inputs, targets)
         metrics = jax.device_get(metrics)  # one small host sync per epoch decides the loop
         history.append(metrics)
-        epoch = len(history)
         active = np.asarray(jax.device_get(state.active))
         if progress_fn is not None:
-            progress_fn(epoch, metrics)
+            progress_fn(len(history), metrics)
         if bar is not None:
             elite_mse = np.sort(metrics["holdout_mse"], axis=-1)[..., : config.num_elites].mean(-1)
             bar.set_postfix(holdout=np.array2string(np.atleast_1d(elite_mse), precision=4), training=int(active.sum()))
             bar.update(1)
         if not active.any():
-            break
-    model = fin_c(state)
-    jax.block_until_ready(model)
-    train_s = time.perf_counter() - t0
-    if bar is not None:
-        bar.close()
+            return state, history
 
+
+def _train_info(state: TrainState, model: EnsembleModel, history: list[dict], timings: dict) -> dict:
+    """``train_ensemble``'s info (numpy): per-member best losses, elites, per-epoch history, timings."""
     best = np.asarray(state.best_loss)
     elites = np.asarray(model.elites)
-    info = {
+    return {
         "epochs": np.asarray(state.epoch),
         "holdout_losses": best,
         "elites": elites,
         "holdout_mse": np.take_along_axis(best, elites, axis=-1).mean(-1),
         "holdout_rows": np.asarray(state.holdout_rows),
         "history": {k: np.stack([h[k] for h in history]) for k in history[0]},
-        "setup_s": setup_s,
-        "compile_s": compile_s,
-        "compile_cached": compile_cached,
-        "train_s": train_s,
+        "setup_s": timings["setup_s"],
+        "compile_s": timings["compile_s"],
+        "compile_cached": timings["compile_cached"],
+        "train_s": timings["train_s"],
     }
-    return model, info

@@ -2,7 +2,8 @@
 
 Entry points: ``make(name, version=None, **EnvConfig overrides) -> Env`` (pure ``reset(key)`` /
 ``step(state, action)`` on one env; vmap for batches), ``termination_fn(env_name)`` for model
-rollouts, and ``make_cpu`` for gymnasium's C envs (evaluated by ``cocoa_jax.evaluation.cpu``).
+rollouts, and ``make_cpu`` / ``make_cpu_env`` for gymnasium's C envs (checked and time-limited, as
+``cocoa_jax.evaluation.cpu`` evaluates on; or bare, as the dataset collection steps).
 """
 
 from cocoa_jax.envs.locomotion import (
@@ -26,7 +27,15 @@ def make_cpu(name: str, version: str | None = None, **kwargs):
     return cpu.make_cpu(name, version, **kwargs)
 
 
+def make_cpu_env(name: str, version: str = "v4"):
+    """gymnasium's bare C MuJoCo env (see ``cocoa_jax.envs.cpu``)."""
+    from cocoa_jax.envs import cpu  # lazy: imports gymnasium
+
+    return cpu.make_cpu_env(name, version)
+
+
 __all__ = [
     "ENV_NAMES", "GYM_IDS", "VERSIONS", "Env", "EnvConfig", "EnvParams", "State", "is_healthy_from_obs",
-    "is_healthy_from_state", "load_mj_model", "make", "make_cpu", "make_from_config", "termination_fn",
+    "is_healthy_from_state", "load_mj_model", "make", "make_cpu", "make_cpu_env", "make_from_config",
+    "termination_fn",
 ]

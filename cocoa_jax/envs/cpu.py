@@ -4,6 +4,9 @@
 wrapper that validates actions (width, finiteness: a ``ValueError`` on the host, before MuJoCo
 sees it) and, for v4, clips them to [-1, 1] like D4RL's ``NormalizedBoxEnv``. Policies are evaluated
 on these envs by ``cocoa_jax.evaluation.cpu``.
+
+``make_cpu_env("hopper")`` is the bare env (no time limit, no checks, no clipping), for the dataset
+collection and the behaviour-policy evaluation, which apply D4RL's time limit and clipping themselves.
 """
 
 
@@ -55,3 +58,12 @@ def make_cpu(name: str, version: str | None = None, *, max_episode_steps: int = 
         env = gymnasium.make(f"{GYM_IDS[name]}-{version}", max_episode_steps=max_episode_steps, **kwargs)
     clip = (version == "v4") if clip_actions is None else clip_actions
     return CheckedAction(env, clip)
+
+
+def make_cpu_env(name: str, version: str = "v4"):
+    """gymnasium's C env, unwrapped: the caller applies D4RL's time limit and action clipping."""
+    if name not in GYM_IDS:
+        raise ValueError(f"unknown env {name!r}: expected one of {sorted(GYM_IDS)}")
+    with warnings.catch_warnings():  # v4 is "out of date" for gymnasium, but it is D4RL's math
+        warnings.simplefilter("ignore")
+        return gymnasium.make(f"{GYM_IDS[name]}-{version}").unwrapped
