@@ -33,7 +33,7 @@ from cocoa_jax.cocoa.anchors import CocoaState, precompute_dataset_anchors
 from cocoa_jax.data.buffer import Batch
 from cocoa_jax.dynamics import forward_config, init_model
 from cocoa_jax.networks import NetConfig
-from cocoa_jax.train import scan_mean_metrics
+from cocoa_jax.train.epoch import dataset_rows, scan_mean_metrics
 
 DIMS = {"hopper": (11, 3), "halfcheetah": (17, 6), "walker2d": (17, 6)}
 
@@ -104,12 +104,9 @@ def _make_step(alg, batch_size: int, precomputed: bool):
 
     def one_seed(state, data, anchors, key):
         k_idx, k_upd = jax.random.split(key)
-        idx = jax.random.randint(k_idx, (batch_size,), 0, data.observations.shape[0])
-        b = jax.tree.map(lambda x: jnp.take(x, idx, axis=0), data)
-        if precomputed:  # per-seed anchors [N, obs] for this seed's models
-            anc, nxt = anchors.take(idx)
-            b = algos.AnchoredBatch(b.observations, b.actions, b.rewards, b.next_observations, b.terminals, anc, nxt)
-        return alg.update(state, b, k_upd)
+        # the trainer's sampler: per-seed precomputed anchors [N, obs], or anchors on the fly (+COCOA)
+        return alg.update(state, dataset_rows(alg, state, data, anchors if precomputed else None, k_idx,
+                                              batch_size), k_upd)
 
     def step(states, data, anchors, keys):
         return jax.vmap(one_seed, in_axes=(0, None, 0 if precomputed else None, 0))(states, data, anchors, keys)

@@ -15,7 +15,7 @@ from absl import app, flags
 
 from cocoa_jax import algos
 from cocoa_jax.cocoa.pipeline import CocoaPipelineConfig
-from experiments.xla_env import use_deterministic_gpu_ops
+from experiments.xla_env import DEFAULT_COMPILATION_CACHE, use_compilation_cache, use_deterministic_gpu_ops
 
 FLAGS = flags.FLAGS
 flags.DEFINE_enum("algo", "iql", list(algos.ALGORITHMS), "Base algorithm.")
@@ -28,11 +28,12 @@ flags.DEFINE_integer("num_seeds", 4, "Seeds trained side by side (vmapped).")
 flags.DEFINE_integer("seed", 0, "Root seed; seed i of the run is derived from it.")
 flags.DEFINE_integer("first_seed", 0, "Index of the run's first seed: --num_seeds=1 --first_seed=i reruns seed i "
                      "of a multi-seed run alone, with the same results (COCOA models and evaluation included).")
-flags.DEFINE_integer("epochs", None, "Epochs (default: 200 for BC, 1000 otherwise, as the Kit).")
+flags.DEFINE_integer("epochs", None, "Epochs (default: the algorithm's reference run script's, "
+                     "cocoa_jax.algos.run_defaults).")
 flags.DEFINE_integer("steps_per_epoch", 1000, "Updates per epoch.")
 flags.DEFINE_integer("batch_size", 256, "Batch size per seed.")
-flags.DEFINE_integer("eval_episodes", None, "Evaluation episodes per seed (default: 20 for BC, 10 otherwise, as "
-                     "the Kit).")
+flags.DEFINE_integer("eval_episodes", None, "Evaluation episodes per seed (default: the algorithm's reference run "
+                     "script's).")
 flags.DEFINE_integer("eval_every", 10, "Learning-curve evaluation interval in epochs.")
 flags.DEFINE_integer("eval_group", None, "Learning-curve evaluations batched into one call (scores logged per "
                      "group). Default: 10 with the CPU evaluator; with MJX enough for >= 1,024 episodes per call.")
@@ -60,6 +61,8 @@ flags.DEFINE_enum("compute_dtype", "float32", ["float32", "bfloat16"],
                   "Network trunk compute dtype: float32 (reference) or bfloat16 (mixed precision; GPU).")
 flags.DEFINE_bool("deterministic_gpu", False, "XLA:GPU deterministic reductions/scatters (MJX physics is "
                   "otherwise not run-to-run reproducible on a GPU; slower).")
+flags.DEFINE_string("compilation_cache", DEFAULT_COMPILATION_CACHE, "JAX's persistent compilation cache directory "
+                    "(a resumed or repeated run loads its compiled programs from it); '' turns it off.")
 flags.DEFINE_integer("stop_after", None, "Return after this many epochs (resume later with the same command).")
 flags.DEFINE_float("time_budget_s", None, "Return, resumable, before this many seconds of this call are spent "
                    "(COCOA fitting included; the pending curve evaluation and the last save come on top).")
@@ -101,6 +104,7 @@ def main(argv):
         logging.info("XLA_FLAGS=%s", use_deterministic_gpu_ops())
     import jax
 
+    use_compilation_cache(FLAGS.compilation_cache)
     if FLAGS.matmul_precision != "default":
         jax.config.update("jax_default_matmul_precision", FLAGS.matmul_precision)
     logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs every save at INFO
@@ -133,15 +137,15 @@ def format_summary(summary: dict) -> str:
     lines = [f"{name} on {summary['task']}: last-{summary['last_k']} normalised score "
              f"{summary['last_k_score_mean']:.1f} ± {summary['last_k_score_std']:.1f}"]
     lines += [f"  seed {i}: {s:.1f}" for i, s in enumerate(summary["last_k_score_per_seed"])]
-    if "best_score_mean" in summary:  # summaries written before it existed lack it
-        lines.append(f"  best over evaluations (CORL's 'best'): {summary['best_score_mean']:.1f} ± "
-                     f"{summary['best_score_std']:.1f}")
-    t, calls = summary["timings"], summary.get("calls", 1)
-    speed = summary.get("updates_per_s_per_seed")
+    lines.append(f"  best over evaluations (CORL's 'best'): {summary['best_score_mean']:.1f} ± "
+                 f"{summary['best_score_std']:.1f}")
+    t, calls = summary["timings"], summary["calls"]
+    speed = summary["updates_per_s_per_seed"]
     lines.append(f"  time{f' over {calls} calls' if calls > 1 else ''}: compile {t['compile_s']:.0f} s, "
                  f"train {t['train_s']:.0f} s{f' ({speed:.0f} updates/s per seed)' if speed else ''}, "
-                 f"eval {t['eval_s']:.0f} s, anchors {t.get('anchors_s', 0.0):.0f} s, "
-                 f"COCOA models {t['cocoa_fit_s']:.0f} s")
+                 f"eval {t['eval_s']:.0f} s, anchors {t['anchors_s']:.0f} s, "
+                 f"COCOA models {t['cocoa_fit_s']:.0f} s; wall-clock {summary['wall_s']:.0f} s, "
+                 f"{100 * summary['eval_share']:.0f} % of it evaluating")
     return "\n".join(lines)
 
 

@@ -26,3 +26,26 @@ def use_deterministic_gpu_ops() -> str:
         flags.append(DETERMINISTIC_GPU_FLAG)
     os.environ["XLA_FLAGS"] = " ".join(flags)
     return os.environ["XLA_FLAGS"]
+
+
+DEFAULT_COMPILATION_CACHE = "~/.cache/cocoa_jax/xla"
+
+
+def use_compilation_cache(directory: str | None) -> str | None:
+    """Keep compiled XLA programs in ``directory`` (JAX's persistent compilation cache), so a resumed or
+    repeated run loads its epoch and evaluation programs instead of compiling them again; None or ""
+    leaves it off. Returns the directory used.
+
+    Why: the MJX evaluator alone compiles for ~95 s on a GPU, in every process that evaluates. Programs
+    that compile in under a second are not worth a file, and are left out (JAX's default threshold).
+    """
+    if not directory:
+        return None
+    import pathlib
+
+    import jax
+
+    path = pathlib.Path(directory).expanduser()
+    path.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    return str(path)

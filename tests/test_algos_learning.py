@@ -55,6 +55,8 @@ def make_train(alg, steps, batch_size=BS):
         def step(state, k):
             k_batch, k_update = jax.random.split(k)
             batch = sample(dataset, k_batch, batch_size)
+            if alg.config.cocoa:  # anchors enter an update in its batch
+                batch = algos.with_anchors(batch, alg.anchor_fn, state.cocoa)
             state, m = alg.update(state, batch, k_update)
             return state, {**m, "batch_reward_mean": batch.rewards.mean()}
 

@@ -304,7 +304,7 @@ def test_cql_update_order_by_hand(backup):
 def test_training_evaluation_acts_with_the_mean_action():
     """The trainer's evaluator passes key=None (offlinerlkit.md §1.6: deterministic evaluation): CQL acts with
     max_a·tanh(mu), by hand; a stochastic call differs from it and needs a key."""
-    from cocoa_jax.train import _policy_apply
+    from cocoa_jax.train.curve import policy_apply as _policy_apply
 
     algo = algos.make_algorithm("cql", 3, 2, algos.CQLConfig(net=TINY))
     pp = algo.policy_params(algo.init(jax.random.PRNGKey(1)))
@@ -321,7 +321,7 @@ def test_training_evaluation_acts_with_iql_and_bc_means():
     """IQL's evaluation action is its tanh-bounded mean (Kit select_action, clipped to the bounds; the free
     log-std plays no part); BC's is its deterministic max_a·tanh output. Both by hand through the trainer's
     evaluator, which passes key=None."""
-    from cocoa_jax.train import _policy_apply
+    from cocoa_jax.train.curve import policy_apply as _policy_apply
 
     obs = np.random.default_rng(1).normal(size=(4, 3)).astype(np.float32)
     for name, config, head in (("iql", algos.IQLConfig(net=TINY), "mu"), ("bc", algos.BCConfig(net=TINY), "out")):
@@ -425,11 +425,16 @@ def test_cocoa_needs_anchors():
     config = algos.BCConfig(cocoa=True, net=net)
     st = jax.jit(lambda k: bc.init(k, config, 2, 1))(jax.random.PRNGKey(0))
     b = Batch(jnp.ones((3, 2)), jnp.zeros((3, 1)), jnp.zeros(3), jnp.ones((3, 2)), jnp.zeros(3))
-    with pytest.raises(ValueError, match="needs anchors"):
-        bc.make_update(config, 1, anchor_fn=None)(st, b, jax.random.PRNGKey(0))
-    # precomputed anchors in the batch work without an anchor_fn, and equal computing them on the fly
+    with pytest.raises(ValueError, match="needs anchors in its batch"):
+        bc.make_update(config, 1)(st, b, jax.random.PRNGKey(0))
+    # anchors filled on the fly (with_anchors) equal the same anchors given in the batch
     fn = lambda cs, obs, key: 0.5 * obs
-    anchored = jax.jit(lambda b: algos.with_anchors(b, fn, None))(b)
-    _, m1 = jax.jit(bc.make_update(config, 1, anchor_fn=None))(st, anchored, jax.random.PRNGKey(0))
-    _, m2 = jax.jit(bc.make_update(config, 1, anchor_fn=fn))(st, b, jax.random.PRNGKey(0))
+    on_the_fly = jax.jit(lambda b: algos.with_anchors(b, fn, None))(b)
+    given = algos.AnchoredBatch(b.observations, b.actions, b.rewards, b.next_observations, b.terminals,
+                                0.5 * b.observations, 0.5 * b.next_observations)
+    np.testing.assert_array_equal(on_the_fly.anchors, given.anchors)
+    _, m1 = jax.jit(bc.make_update(config, 1))(st, on_the_fly, jax.random.PRNGKey(0))
+    _, m2 = jax.jit(bc.make_update(config, 1))(st, given, jax.random.PRNGKey(0))
+    _, m0 = jax.jit(bc.make_update(config, 1))(st, given.replace(anchors=b.observations), jax.random.PRNGKey(0))
     np.testing.assert_allclose(float(m1["actor_loss"]), float(m2["actor_loss"]), rtol=1e-6)
+    assert float(m0["actor_loss"]) != float(m2["actor_loss"])  # the update does read the batch's anchors

@@ -8,7 +8,7 @@ from cocoa_jax import dynamics
 from cocoa_jax.cocoa.anchor_seeker import SeekerConfig
 from cocoa_jax.cocoa.pipeline import CocoaPipelineConfig, FitInterrupted, fit_cocoa
 from cocoa_jax.run_io import CheckpointStore
-from cocoa_jax.train import _StageCheckpoints
+from cocoa_jax.train.models import StageCheckpoints as _StageCheckpoints
 
 CFG = CocoaPipelineConfig(dynamics_hidden=(8, 8), dynamics_members=3, dynamics_elites=2, dynamics_max_epochs=2,
                           seeker=SeekerConfig(hidden_dims=(8,), max_epochs=2))

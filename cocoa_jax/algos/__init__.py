@@ -3,14 +3,16 @@
 Each algorithm module (``bc``, ``cql``, ``iql``) has a typed frozen config, a ``flax.struct`` state and
 
 * ``init(key, config, obs_dim, act_dim, cocoa_state=None) -> state``
-* ``make_update(config, act_dim, anchor_fn=None)`` -> ``update(state, batch, key) -> (state, metrics)``
+* ``RUN_DEFAULTS``: the reference run's epochs, evaluation episodes, data convention and reward scaling
+* ``make_update(config, act_dim)`` -> ``update(state, batch, key) -> (state, metrics)``
 * ``make_act(config, act_dim, anchor_fn=None)`` -> ``act(policy_params, obs, key, deterministic=True)``
 * ``policy_params(state) -> PolicyParams``
+* optionally ``make_collect(config, obs_dim, act_dim, anchor_fn)`` -> :class:`ModelRollouts`
 
-:func:`make_algorithm` binds all of it into one :class:`Algorithm`. ``batch`` is a ``cocoa_jax.data.Batch``
-or an :class:`AnchoredBatch` carrying precomputed anchors; +COCOA otherwise computes anchors with
-``anchor_fn(state.cocoa, obs, key)``. No Python control flow depends on traced values, so
-``jax.vmap(update)`` over a leading seed axis (and ``lax.scan`` over steps) just works.
+:func:`make_algorithm` binds all of it into one :class:`Algorithm`. ``batch`` is a ``cocoa_jax.data.Batch``,
+or for +COCOA an :class:`AnchoredBatch` carrying the anchors of s and s' (:func:`with_anchors` fills one on
+the fly). No Python control flow depends on traced values, so ``jax.vmap(update)`` over a leading seed
+axis (and ``lax.scan`` over steps) just works.
 """
 
 from cocoa_jax.algos import bc, cql, iql, sac_common
@@ -19,15 +21,18 @@ from cocoa_jax.algos.common import (
     AlgoConfig,
     Algorithm,
     AnchoredBatch,
+    ModelRollouts,
     PolicyParams,
+    RunDefaults,
     TrainState,
+    batch_anchors,
     cosine_per_epoch,
-    resolve_anchors,
     with_anchors,
 )
 from cocoa_jax.algos.cql import CQLConfig, CQLState
 from cocoa_jax.algos.iql import IQLConfig, IQLState
-from cocoa_jax.algos.registry import ALGORITHMS, CONFIGS, default_anchor_fn, make_algorithm, make_config, paper_config
+from cocoa_jax.algos.registry import (ALGORITHMS, CONFIGS, default_anchor_fn, make_algorithm, make_config, paper_config,
+                                      register, registered, run_config, run_defaults)
 
 __all__ = [
     "ALGORITHMS",
@@ -41,8 +46,11 @@ __all__ = [
     "CQLState",
     "IQLConfig",
     "IQLState",
+    "ModelRollouts",
     "PolicyParams",
+    "RunDefaults",
     "TrainState",
+    "batch_anchors",
     "bc",
     "cosine_per_epoch",
     "cql",
@@ -51,7 +59,10 @@ __all__ = [
     "make_algorithm",
     "make_config",
     "paper_config",
-    "resolve_anchors",
+    "register",
+    "registered",
+    "run_config",
+    "run_defaults",
     "sac_common",
     "with_anchors",
 ]

@@ -16,12 +16,13 @@ from flax import struct
 from cocoa_jax.algos.common import (
     AlgoConfig,
     AnchorFn,
+    batch_anchors,
     PolicyParams,
+    RunDefaults,
     TrainState,
     adam,
     init_train_state,
     policy_anchors,
-    resolve_anchors,
     sgd_step,
 )
 from cocoa_jax.networks import NetConfig, make_actor
@@ -31,6 +32,10 @@ Array = jax.Array
 # BC+COCOA has no reference sizes (the paper reports BC alone only): our choice mirrors the COCOA sizes
 # used for IQL/MOPO/MOBILE (f/g [64, 64] -> T·d = 64·4, post-bilinear [100, 100]), torch init.
 BC_COCOA_NET = NetConfig(cocoa=True, hidden_dims=(100, 100), tr_hidden_dims=(64, 64), embedding_dim=4, init="torch")
+
+
+# run_bc.py: 200 epochs of 1000 updates, 20 evaluation episodes per epoch (offlinerlkit.md §0).
+RUN_DEFAULTS = RunDefaults(epochs=200, eval_episodes=20)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,11 +72,11 @@ def init(key: Array, config: BCConfig, obs_dim: int, act_dim: int, cocoa_state: 
     return BCState(init_train_state(params, adam(config.lr)), cocoa_state, jnp.zeros((), jnp.int32))
 
 
-def make_update(config: BCConfig, act_dim: int, anchor_fn: AnchorFn | None = None):
+def make_update(config: BCConfig, act_dim: int):
     actor, tx = _actor(config, act_dim), adam(config.lr)
 
     def update(state: BCState, batch, key: Array) -> tuple[BCState, dict]:
-        anc, _ = resolve_anchors(batch, config.cocoa, anchor_fn, state.cocoa, key, need_next=False)
+        anc, _ = batch_anchors(batch, config.cocoa, need_next=False)
 
         def loss_fn(p):
             pred = actor.apply(p, batch.observations, anchor=anc)

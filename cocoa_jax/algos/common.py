@@ -1,17 +1,14 @@
-"""Pieces every algorithm shares: train states, one SGD step, the per-epoch cosine LR, anchors, acting.
+"""Pieces every algorithm shares: run defaults, train states, one SGD step, the per-epoch cosine LR,
+anchored batches, acting, and the :class:`Algorithm` record the trainer runs.
 
-Anchors (COCOA) enter an update in one of two ways, chosen per call and never inside the losses:
-
-* the batch already carries them (:class:`AnchoredBatch` ``anchors`` / ``next_anchors``, e.g. from
-  ``cocoa_jax.cocoa.anchors.precompute_dataset_anchors(...).take(idx)``), or
-* the algorithm computes them with ``anchor_fn(cocoa_state, obs, key) -> anchors`` (the pure function that
-  ``cocoa_jax.cocoa.anchors.make_anchor_fn`` returns), closed over when the update is built, with the
-  frozen seeker + dynamics in ``state.cocoa``. They are computed once per distinct batch of states (s and
-  s') and shared by the actor, critics, target critics and V.
-
-Because ``cocoa_jax.data.sample`` gathers every leaf, an :class:`AnchoredBatch` holding the *whole* dataset
-plus its precomputed anchors samples anchors together with the rows. Anchors differ per seed (each seed
-has its own seeker and dynamics), so such a dataset has a seed axis on ``anchors`` / ``next_anchors``.
+Anchors (COCOA) enter an update one way: in the batch (:class:`AnchoredBatch` ``anchors`` /
+``next_anchors``), under ``stop_gradient``. Whoever builds the batch fills them: the trainer takes a
+dataset's precomputed anchors (``cocoa_jax.cocoa.anchors.DatasetAnchors.take``), computes them on the fly
+with :func:`with_anchors`, or reads the anchors a model rollout stored with its rows. One batch of
+anchors of s and s' is shared by the actor, critics, target critics and V. Acting (evaluation) computes
+the anchors of the current observation with ``anchor_fn(cocoa_state, obs, key)`` (the pure function that
+``cocoa_jax.cocoa.anchors.make_anchor_fn`` returns), with the frozen seeker + dynamics in
+``PolicyParams.cocoa``.
 
 "Alone" algorithms pass ``anchor=None`` to the networks, which ignore it.
 """
@@ -32,6 +29,28 @@ Array = jax.Array
 Metrics = dict[str, Array]
 # anchor_fn(cocoa_state, obs [..., obs_dim], key) -> anchors [..., obs_dim]
 AnchorFn = Callable[[Any, Array, Array | None], Array]
+
+
+# --------------------------------------------------------------------------------------------------
+# Run defaults: what an algorithm's reference run script fixes besides the update
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class RunDefaults:
+    """How the reference trains an algorithm (offlinerlkit.md §0): the trainer's defaults for it."""
+
+    epochs: int = 1000  # of steps_per_epoch updates
+    eval_episodes: int = 10  # per seed and evaluation
+    convention: str = "d4rl"  # how transitions are read (cocoa_jax.data.qlearning_dataset)
+    reward_scaling: str | None = None  # "return_range": r·1000/(R_max − R_min) (IQL's MuJoCo scaling)
+    # The config's LR schedule spans the run: its ``num_epochs`` / ``steps_per_epoch`` fields are set
+    # from the run's unless given.
+    schedule_spans_run: bool = False
+
+    def __post_init__(self):
+        if self.reward_scaling not in (None, "return_range"):
+            raise ValueError(f"RunDefaults.reward_scaling={self.reward_scaling!r}: expected None or 'return_range'")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -135,28 +154,20 @@ def with_anchors(batch: Batch, anchor_fn: AnchorFn, cocoa_state: Any, key: Array
                          batch.terminals, anc, nxt)
 
 
-def resolve_anchors(batch: Batch, cocoa: bool, anchor_fn: AnchorFn | None, cocoa_state: Any, key: Array,
-                    need_next: bool = True) -> tuple[Array | None, Array | None]:
-    """(anchors of s, anchors of s'); (None, None) when alone. Precomputed batch anchors win over anchor_fn.
+def batch_anchors(batch: Batch, cocoa: bool, need_next: bool = True) -> tuple[Array | None, Array | None]:
+    """(anchors of s, anchors of s') from the batch; (None, None) when alone.
 
-    The choice is made at trace time from the batch structure (None or not), so it is vmap-safe.
-    """
+    The check is made at trace time from the batch structure (None or not), so it is vmap-safe."""
     if not cocoa:
         return None, None
     anc = getattr(batch, "anchors", None)
     nxt = getattr(batch, "next_anchors", None) if need_next else None
-    missing = anc is None or (need_next and nxt is None)
-    if missing and anchor_fn is None:
+    if anc is None or (need_next and nxt is None):
         raise ValueError(
-            "a +COCOA update needs anchors: pass a batch with `anchors`"
+            "a +COCOA update needs anchors in its batch: an AnchoredBatch with `anchors`"
             + (" and `next_anchors`" if need_next else "")
-            + " (AnchoredBatch / with_anchors) or build the update with anchor_fn=..."
+            + " (precomputed DatasetAnchors.take, or with_anchors on the fly)"
         )
-    k_obs, k_next = jax.random.split(key)
-    if anc is None:
-        anc = anchor_fn(cocoa_state, batch.observations, k_obs)
-    if need_next and nxt is None:
-        nxt = anchor_fn(cocoa_state, batch.next_observations, k_next)
     sg = jax.lax.stop_gradient
     return sg(anc), (sg(nxt) if nxt is not None else None)
 
@@ -190,15 +201,32 @@ def policy_anchors(cocoa: bool, anchor_fn: AnchorFn | None, pp: PolicyParams, ob
 
 
 @dataclasses.dataclass(frozen=True)
+class ModelRollouts:
+    """An algorithm's model rollouts (MOPO, MOBILE): the trainer's per-seed model buffer and batch mix.
+
+    Every ``every`` updates, ``rollout(state, data, key) -> (rows, valid)`` makes ``[R]`` rows (a
+    ``Batch``, or an ``AnchoredBatch`` whose anchors were computed at rollout time) and a ``[R]`` mask of
+    the rows to keep; they go into a ring of ``capacity`` rows per seed. Each batch then holds
+    ``round(batch_size · real_ratio)`` dataset rows and the rest from that ring."""
+
+    every: int
+    capacity: int
+    real_ratio: float
+    rollout: Callable
+
+
+@dataclasses.dataclass(frozen=True)
 class Algorithm:
     """One algorithm bound to its config and sizes; every function is pure and vmappable over seeds.
 
     * ``init(key, cocoa_state=None) -> state``
-    * ``update(state, batch, key) -> (state, metrics)``
+    * ``update(state, batch, key) -> (state, metrics)``; +COCOA batches carry their anchors
     * ``act(policy_params, obs, key, deterministic=True) -> action``
     * ``policy_params(state) -> PolicyParams``
-    * ``anchor_fn(cocoa_state, obs, key) -> anchors``: the anchor function update and act use (+COCOA;
-      None alone)
+    * ``anchor_fn(cocoa_state, obs, key) -> anchors``: the anchor function act uses, and the trainer
+      fills batches with (+COCOA; None alone)
+    * ``defaults``: the reference run's epochs, evaluation episodes, data convention, reward scaling
+    * ``collect``: model rollouts between blocks of updates (None: the dataset alone)
     """
 
     name: str
@@ -210,3 +238,5 @@ class Algorithm:
     act: Callable
     policy_params: Callable
     anchor_fn: Callable | None = None
+    defaults: RunDefaults = RunDefaults()
+    collect: ModelRollouts | None = None

@@ -36,13 +36,14 @@ from cocoa_jax.algos import sac_common as sac
 from cocoa_jax.algos.common import (
     AlgoConfig,
     AnchorFn,
+    batch_anchors,
     PolicyParams,
+    RunDefaults,
     TrainState,
     adam,
     flat_scalars,
     init_train_state,
     policy_anchors,
-    resolve_anchors,
     sgd_step,
 )
 from cocoa_jax.networks import make_actor, make_critic
@@ -50,6 +51,9 @@ from cocoa_jax.networks import make_actor, make_critic
 Array = jax.Array
 LSE_GROUPINGS = ("per_row", "per_state")
 
+
+# run_cql.py (offlinerlkit.md §0): 1000 epochs of 1000 updates, 10 evaluation episodes.
+RUN_DEFAULTS = RunDefaults(epochs=1000, eval_episodes=10)
 
 @dataclasses.dataclass(frozen=True)
 class CQLConfig(AlgoConfig):
@@ -207,7 +211,7 @@ def critic_loss(critic_params, critic, obs: Array, actions: Array, anc: Array | 
 # --------------------------------------------------------------------------------------------------
 
 
-def make_update(config: CQLConfig, act_dim: int, anchor_fn: AnchorFn | None = None):
+def make_update(config: CQLConfig, act_dim: int):
     actor, critic = _nets(config, act_dim)
     tx_actor, tx_critic, tx_alpha, tx_cql_alpha = _txs(config)
     target_entropy = -float(act_dim) if config.target_entropy is None else float(config.target_entropy)
@@ -226,8 +230,8 @@ def make_update(config: CQLConfig, act_dim: int, anchor_fn: AnchorFn | None = No
         return jax.lax.stop_gradient(r + config.gamma * (1.0 - d) * v_next)
 
     def update(state: CQLState, batch, key: Array) -> tuple[CQLState, dict]:
-        k_anchor, k_pi, k_next, k_cql = jax.random.split(key, 4)
-        anc, next_anc = resolve_anchors(batch, config.cocoa, anchor_fn, state.cocoa, k_anchor)
+        _, k_pi, k_next, k_cql = jax.random.split(key, 4)  # the first was the anchors' (now in the batch)
+        anc, next_anc = batch_anchors(batch, config.cocoa)
         obs, act, next_obs = batch.observations, batch.actions, batch.next_observations
         r, d = flat_scalars(batch)
         alpha = sac.alpha_value(state.alpha.params, config.alpha_clamp)

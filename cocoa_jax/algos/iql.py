@@ -28,20 +28,24 @@ from cocoa_jax.algos import sac_common as sac
 from cocoa_jax.algos.common import (
     AlgoConfig,
     AnchorFn,
+    batch_anchors,
     PolicyParams,
+    RunDefaults,
     TrainState,
     adam,
     cosine_per_epoch,
     flat_scalars,
     init_train_state,
     policy_anchors,
-    resolve_anchors,
     sgd_step,
 )
 from cocoa_jax.networks import make_actor, make_critic, make_value
 
 Array = jax.Array
 ADVANTAGE_V = ("updated", "pre_update")
+# run_iql.py (offlinerlkit.md §0, §4.2): 1000 epochs, 10 episodes, rewards ×1000/(R_max − R_min), and the
+# actor's cosine LR spans the run.
+RUN_DEFAULTS = RunDefaults(epochs=1000, eval_episodes=10, reward_scaling="return_range", schedule_spans_run=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -133,13 +137,13 @@ def init(key: Array, config: IQLConfig, obs_dim: int, act_dim: int, cocoa_state:
     )
 
 
-def make_update(config: IQLConfig, act_dim: int, anchor_fn: AnchorFn | None = None):
+def make_update(config: IQLConfig, act_dim: int):
     actor, critic, value = _nets(config, act_dim)
     tx_actor, tx_critic, tx_value = _txs(config)
     expectile = config.expectile_value
 
     def update(state: IQLState, batch, key: Array) -> tuple[IQLState, dict]:
-        anc, next_anc = resolve_anchors(batch, config.cocoa, anchor_fn, state.cocoa, key)
+        anc, next_anc = batch_anchors(batch, config.cocoa)
         obs, act, next_obs = batch.observations, batch.actions, batch.next_observations
         r, d = flat_scalars(batch)
         q_target = jax.lax.stop_gradient(sac.min_q(critic.apply(state.critic_target, obs, act, anc)))

@@ -1,4 +1,7 @@
-"""``make_algorithm(name, ...)``: one entry point for BC / CQL / IQL, alone or +COCOA."""
+"""``make_algorithm(name, ...)``: one entry point for BC / CQL / IQL, alone or +COCOA.
+
+Adding an algorithm: a module with a config, ``RUN_DEFAULTS``, ``init``, ``make_update``, ``make_act``,
+``policy_params`` (and optionally ``make_collect``), named in ``_MODULES``."""
 
 from __future__ import annotations
 
@@ -6,18 +9,50 @@ import dataclasses
 from typing import Any
 
 from cocoa_jax.algos import bc, cql, iql
-from cocoa_jax.algos.common import AlgoConfig, Algorithm, AnchorFn
+from cocoa_jax.algos.common import AlgoConfig, Algorithm, AnchorFn, RunDefaults
 
 _MODULES = {"bc": bc, "cql": cql, "iql": iql}
 CONFIGS: dict[str, type[AlgoConfig]] = {"bc": bc.BCConfig, "cql": cql.CQLConfig, "iql": iql.IQLConfig}
 ALGORITHMS = tuple(sorted(_MODULES))
 
 
+def register(name: str, module, config_class: type[AlgoConfig]) -> None:
+    """Add an algorithm under ``name``: ``module`` holds ``RUN_DEFAULTS``, ``init``, ``make_update``,
+    ``make_act``, ``policy_params`` and optionally ``make_collect``; its configs are ``config_class``.
+    The trainer, the checkpoints and the evaluation then take it like the built-in ones."""
+    missing = [a for a in ("RUN_DEFAULTS", "init", "make_update", "make_act", "policy_params") if not hasattr(module, a)]
+    if missing:
+        raise ValueError(f"register({name!r}): the module lacks {missing}")
+    if not (isinstance(config_class, type) and issubclass(config_class, AlgoConfig)):
+        raise ValueError(f"register({name!r}): config_class must be an AlgoConfig subclass, got {config_class!r}")
+    _MODULES[name] = module
+    CONFIGS[name] = config_class
+
+
+def registered() -> tuple[str, ...]:
+    """The names of every algorithm the registry holds (the built-in ``ALGORITHMS`` and registered ones)."""
+    return tuple(sorted(_MODULES))
+
+
 def _module(name: str):
     key = name.lower() if isinstance(name, str) else name
     if key not in _MODULES:
-        raise ValueError(f"unknown algorithm {name!r}: expected one of {list(ALGORITHMS)}")
+        raise ValueError(f"unknown algorithm {name!r}: expected one of {list(registered())}")
     return key, _MODULES[key]
+
+
+def run_defaults(name: str) -> RunDefaults:
+    """How the reference run script trains ``name`` (epochs, evaluation episodes, data convention, ...)."""
+    return _module(name)[1].RUN_DEFAULTS
+
+
+def run_config(name: str, task: str, cocoa: bool, epochs: int, steps_per_epoch: int, **overrides) -> AlgoConfig:
+    """``paper_config`` for a run of ``epochs`` × ``steps_per_epoch`` updates: an LR schedule that spans
+    the run (``RunDefaults.schedule_spans_run``) gets the run's length unless ``overrides`` set it."""
+    if run_defaults(name).schedule_spans_run:
+        overrides.setdefault("num_epochs", epochs)
+        overrides.setdefault("steps_per_epoch", steps_per_epoch)
+    return paper_config(name, task, cocoa=cocoa, **overrides)
 
 
 def make_config(name: str, **overrides) -> AlgoConfig:
@@ -60,9 +95,10 @@ def make_algorithm(name: str, obs_dim: int, act_dim: int, config: AlgoConfig | N
                    anchor_fn: AnchorFn | None = None, **overrides) -> Algorithm:
     """Bind algorithm ``name`` to a config and sizes.
 
-    ``config`` defaults to ``make_config(name, **overrides)``. For +COCOA, ``anchor_fn`` defaults to the real
-    anchor-seeking rollout (:func:`default_anchor_fn`); pass your own ``anchor_fn(cocoa_state, obs, key)``
-    to change it, and give the frozen models to ``init(key, cocoa_state)``.
+    ``config`` defaults to ``make_config(name, **overrides)``. For +COCOA, ``anchor_fn`` (what acting uses,
+    and what batches are filled with) defaults to the real anchor-seeking rollout
+    (:func:`default_anchor_fn`); pass your own ``anchor_fn(cocoa_state, obs, key)`` to change it, and give
+    the frozen models to ``init(key, cocoa_state)``.
     """
     key, mod = _module(name)
     if config is None:
@@ -83,8 +119,10 @@ def make_algorithm(name: str, obs_dim: int, act_dim: int, config: AlgoConfig | N
         obs_dim=obs_dim,
         act_dim=act_dim,
         init=init,
-        update=mod.make_update(config, act_dim, anchor_fn),
+        update=mod.make_update(config, act_dim),
         act=mod.make_act(config, act_dim, anchor_fn),
         policy_params=mod.policy_params,
         anchor_fn=anchor_fn,
+        defaults=mod.RUN_DEFAULTS,
+        collect=mod.make_collect(config, obs_dim, act_dim, anchor_fn) if hasattr(mod, "make_collect") else None,
     )

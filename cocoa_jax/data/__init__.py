@@ -3,9 +3,12 @@
 Data flow: a file (D4RL HDF5 or Minari) -> :class:`RawDataset` (per-step arrays, host) ->
 :func:`qlearning_dataset` under a named convention -> :class:`Transitions` (flat, host) ->
 :func:`to_device` -> :class:`Batch` (device pytree) -> :func:`sample` / :func:`sample_per_seed`.
+Online data (replay buffers, model rollouts) goes into a :class:`RingBuffer`; both sample with
+:func:`uniform_rows`.
 """
 
-from cocoa_jax.data.buffer import Batch, sample, sample_per_seed, to_device
+from cocoa_jax.data.buffer import Batch, sample, sample_per_seed, to_device, uniform_rows
+from cocoa_jax.data.ring import RingBuffer, ring_init, ring_push, ring_sample
 from cocoa_jax.data.d4rl import (
     RawDataset,
     default_dataset_dir,
@@ -18,7 +21,6 @@ from cocoa_jax.data.errors import DatasetError
 from cocoa_jax.data.minari import default_minari_dir, load_minari, write_minari
 from cocoa_jax.data.qlearning import (
     CONVENTIONS,
-    DEFAULT_CONVENTION,
     Transitions,
     qlearning_dataset,
     scale_rewards_by_return_range,

@@ -6,7 +6,8 @@ Two conventions, both faithful to the loaders the published numbers were made wi
 ``"d4rl"``
     ``d4rl.qlearning_dataset``: ``next_obs[i] = observations[i + 1]``; every row flagged ``timeouts``
     is dropped (its obs[i+1] belongs to the next episode), the last row is dropped, terminal rows
-    are kept with done = 1. Default for BC, CQL and IQL (OfflineRL-Kit HEAD loads them this way).
+    are kept with done = 1. BC, CQL and IQL read their data this way (OfflineRL-Kit HEAD does; each
+    algorithm's ``RUN_DEFAULTS.convention`` says which it reads).
 
 ``"stored_next"``
     OfflineRL-Kit's own ``qlearning_dataset``: the same loop and the same drops, but
@@ -35,17 +36,6 @@ from cocoa_jax.data.errors import DatasetError
 log = logging.getLogger(__name__)
 
 CONVENTIONS = ("d4rl", "stored_next", "all")
-
-# Which convention each algorithm reads its data with, by default.
-DEFAULT_CONVENTION = {
-    "bc": "d4rl",
-    "cql": "d4rl",
-    "iql": "d4rl",
-    "mopo": "stored_next",
-    "mobile": "stored_next",
-    "dynamics": "stored_next",
-    "cocoa": "stored_next",
-}
 
 
 @dataclasses.dataclass

@@ -1,0 +1,104 @@
+"""The typed configuration of one training run: S seeds of one (algorithm, variant, task)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+from cocoa_jax import algos, data as data_lib
+from cocoa_jax.cocoa.pipeline import CocoaPipelineConfig
+
+EVAL_BACKENDS = ("auto", "mjx", "cpu")
+CPU_EVAL_GROUP = 10  # the automatic eval_group with the CPU evaluator, and its floor with MJX
+MJX_EVAL_BATCH = 1024  # episodes per MJX evaluation call the automatic eval_group aims for
+# The automatic eval_group keeps its [G, S] actor buffer (on the device and in every checkpoint) under
+# this: CQL+COCOA's 8192-wide actor is 19 MB a seed, so 4 seeds get groups of 3, not 26.
+MAX_CURVE_BUFFER_BYTES = 256 * 2**20
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """One training run of ``num_seeds`` seeds. ``None`` defaults come from the algorithm's reference
+    run script (``algos.run_defaults``)."""
+
+    algo: str = "iql"
+    task: str = "hopper-medium-v2"
+    cocoa: bool = False
+    num_seeds: int = 4
+    seed: int = 0
+    first_seed: int = 0  # index of this run's first seed (rerun seed i alone: num_seeds=1, first_seed=i)
+    epochs: int | None = None  # None: the reference run script's
+    steps_per_epoch: int = 1000
+    batch_size: int = 256
+    eval_episodes: int | None = None  # per seed and evaluation; None: the reference run script's
+    eval_every: int = 10  # learning-curve evaluation every this many epochs (before the final window)
+    # Learning-curve evaluations batched into one call: MJX evaluation is latency-bound (a step of
+    # 1,024 episodes costs about what a step of 40 does), so the curve's scores are logged when a group
+    # of this many is full. None: ``curve_group_size`` picks it (see there).
+    eval_group: int | None = None
+    last_k: int = 10  # the paper's score: mean over the last k epochs' evaluations
+    checkpoint_every: int = 10
+    precompute_anchors: bool = True  # +COCOA: anchors of all dataset s, s' once (same values as on the fly)
+    shard_seeds: bool = True  # spread the seed axis over all local devices (no-op with one device)
+    # Evaluation backend: "mjx" (batched on the accelerator), "cpu" (gymnasium's C MuJoCo in worker
+    # processes; much faster than MJX on a CPU-only machine), "auto" (mjx unless the backend is the CPU).
+    eval_backend: str = "auto"
+    solver_iterations: int | None = None  # MJX evaluation solver override (None: the XML's own)
+    ls_iterations: int | None = None
+    dataset: str | None = None  # an HDF5 file to use instead of resolving the task name
+    dataset_size: int | None = None  # size of a generated dataset (None: the recipe's default)
+    algo_overrides: tuple[tuple[str, Any], ...] = ()  # algorithm config fields, e.g. (("expectile", 0.8),)
+    compute_dtype: str = "float32"  # network trunks: "float32" (reference) | "bfloat16" (mixed precision)
+    cocoa_pipeline: CocoaPipelineConfig = CocoaPipelineConfig()
+    # +COCOA: a run directory whose fitted COCOA models to reuse instead of fitting them again (they
+    # depend only on the data, the pipeline config, --seed and the seed index, not on the algorithm).
+    cocoa_models_from: str | None = None
+
+    def __post_init__(self):
+        if self.eval_backend not in EVAL_BACKENDS:
+            raise ValueError(f"TrainConfig.eval_backend={self.eval_backend!r}: expected one of {EVAL_BACKENDS}")
+        if self.algo not in algos.registered():
+            raise ValueError(f"unknown algorithm {self.algo!r}: expected one of {list(algos.registered())}")
+        defaults = algos.run_defaults(self.algo)
+        for name in ("epochs", "eval_episodes"):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, getattr(defaults, name))
+        data_lib.parse_task(self.task)
+        for name in ("num_seeds", "epochs", "steps_per_epoch", "batch_size", "eval_episodes", "eval_every",
+                     "eval_group", "last_k", "checkpoint_every"):
+            if getattr(self, name) is not None and getattr(self, name) < 1:  # eval_group None: automatic
+                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+    def algo_config(self) -> algos.AlgoConfig:
+        cfg = algos.run_config(self.algo, self.task, self.cocoa, self.epochs, self.steps_per_epoch,
+                               **dict(self.algo_overrides))
+        return cfg.with_compute_dtype(self.compute_dtype)
+
+    def curve_group_size(self, eval_backend: str, actor_bytes: int = 0) -> int:
+        """``eval_group``, or when None: 10 with the CPU evaluator (its cost grows with episodes, so
+        batching gains nothing and smaller groups log sooner); with MJX enough snapshots for at least
+        ``MJX_EVAL_BATCH`` episodes per call, at least 10, at most the run's curve evaluations (an MJX
+        step is latency-bound). Either way the group's actors (``actor_bytes`` per seed) stay under
+        ``MAX_CURVE_BUFFER_BYTES``."""
+        if self.eval_group is not None:
+            return self.eval_group
+        if eval_backend == "cpu":
+            wanted = CPU_EVAL_GROUP
+        else:
+            wanted = max(CPU_EVAL_GROUP, math.ceil(MJX_EVAL_BATCH / (self.num_seeds * self.eval_episodes)))
+            wanted = min(wanted, len(self.eval_epochs()))
+        if actor_bytes > 0:
+            wanted = min(wanted, MAX_CURVE_BUFFER_BYTES // (self.num_seeds * actor_bytes))
+        return max(1, wanted)
+
+    def eval_epochs(self) -> list[int]:
+        """1-based epochs with a learning-curve evaluation (the last k are evaluated at the end)."""
+        window_start = self.epochs - min(self.last_k, self.epochs) + 1
+        return [e for e in range(self.eval_every, window_start, self.eval_every)]
+
+    def resolved_backend(self, default_backend: str) -> str:
+        """``eval_backend`` with "auto" resolved against JAX's default backend."""
+        if self.eval_backend == "auto":
+            return "cpu" if default_backend == "cpu" else "mjx"
+        return self.eval_backend

@@ -1,0 +1,120 @@
+"""Evaluating policy snapshots: learning-curve groups, their evaluation keys, and the evaluator.
+
+MJX evaluation is latency-bound (up to ~1,000 episodes cost about what 40 do), so snapshots are
+evaluated together: the learning curve's (every ``eval_every`` epochs) ``eval_group`` at a time, and
+the paper's metric, the last ``last_k`` epochs' actors, in one call at the end. A snapshot's episodes
+depend only on (run seed, epoch, global seed index), never on its group or the seeds beside it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import pathlib
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cocoa_jax import algos, data as data_lib
+from cocoa_jax.train.config import TrainConfig
+
+
+class CurveGroup:
+    """Learning-curve snapshots waiting to be evaluated together: ``buffer`` [G, S, ...actor], one slot
+    per pending epoch in ``epochs``. A group is evaluated when G are pending or at the last curve
+    epoch, so its members (and their evaluation keys) depend only on the schedule, not on where a run
+    was stopped and resumed. Unused slots are evaluated too (free on a latency-bound MJX batch, and one
+    compiled shape); the CPU evaluator gets only the pending slots (its cost grows with episodes)."""
+
+    def __init__(self, size: int, actor_like, last_epoch: int):
+        self.size, self.last_epoch = size, last_epoch
+        self.buffer = jax.tree.map(lambda x: jnp.zeros((size,) + x.shape, x.dtype), actor_like)
+        self.epochs: list[int] = []
+
+    def add(self, epoch: int, actor) -> None:
+        slot = len(self.epochs)
+        self.buffer = jax.tree.map(lambda buf, x: buf.at[slot].set(x), self.buffer, actor)
+        self.epochs.append(epoch)
+
+    def full_at(self, epoch: int) -> bool:
+        return bool(self.epochs) and (len(self.epochs) == self.size or epoch == self.last_epoch)
+
+
+def eval_keys(k_eval: jax.Array, epochs: list[int], n: int, global_seeds: jax.Array) -> jax.Array:
+    """``[n, S]`` evaluation keys: slot j holds the snapshot of ``epochs[j]`` (spare slots: epoch 0),
+    seed g's key ``fold_in(fold_in(k_eval, epoch), g)``."""
+    ep = jnp.asarray(list(epochs) + [0] * (n - len(epochs)), jnp.int32)
+
+    def one(e, g):
+        return jax.random.fold_in(jax.random.fold_in(k_eval, e), g)
+
+    return jax.vmap(lambda e: jax.vmap(lambda g: one(e, g))(global_seeds))(ep)
+
+
+def resolve_eval_group(cfg: TrainConfig, workdir: pathlib.Path, actor_bytes: Callable[[], int]) -> TrainConfig:
+    """Fix ``eval_group`` for this run: the value a resumed run started with (its checkpoints hold
+    groups of that size), else ``curve_group_size`` of this backend (``actor_bytes()`` is only traced
+    then). config.json records the result."""
+    if cfg.eval_group is not None:
+        return cfg
+    config_path = workdir / "config.json"
+    if config_path.exists():
+        saved = json.loads(config_path.read_text()).get("train", {}).get("eval_group")
+        if isinstance(saved, int):
+            return dataclasses.replace(cfg, eval_group=saved)
+    backend = cfg.resolved_backend(jax.default_backend())
+    return dataclasses.replace(cfg, eval_group=cfg.curve_group_size(backend, actor_bytes()))
+
+
+def actor_bytes(algo: algos.Algorithm) -> int:
+    """Bytes of one seed's actor parameters (shapes only; nothing is initialised)."""
+    shapes = jax.eval_shape(lambda k: algo.policy_params(algo.init(k, None)).actor, jax.random.key(0))
+    return int(sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(shapes)))
+
+
+def stacked_policy(actors, pp: algos.PolicyParams) -> algos.PolicyParams:
+    """A [K, S] stack of actor snapshots with the (frozen) COCOA parameters broadcast alongside."""
+    k = jax.tree.leaves(actors)[0].shape[0]
+    return algos.PolicyParams(actor=actors, cocoa=jax.tree.map(lambda x: jnp.broadcast_to(x, (k,) + x.shape),
+                                                               pp.cocoa))
+
+
+@functools.lru_cache(maxsize=16)
+def policy_apply(algo: algos.Algorithm):
+    """``(policy_params, obs, key | None) -> action``: the mean action when ``key`` is None."""
+
+    def apply(pp, obs, key):
+        return algo.act(pp, obs, key, key is None)
+
+    return apply
+
+
+def make_evaluator(cfg: TrainConfig, task: data_lib.Task, algo: algos.Algorithm):
+    """``run_eval(policy_params [K, S], keys [K, S]) -> (returns, scores)`` as numpy ``[K, S, E]``,
+    in MJX or gymnasium's C MuJoCo (``cfg.eval_backend``)."""
+    apply = policy_apply(algo)
+    if cfg.resolved_backend(jax.default_backend()) == "cpu":
+        from cocoa_jax.evaluation.cpu import evaluate_cpu
+
+        def run_cpu(pp, keys):
+            out = evaluate_cpu(task.env_name, apply, pp, keys, cfg.eval_episodes, version=task.env_version,
+                               batch_ndim=2)
+            return np.asarray(out["returns"]), np.asarray(out["scores"])
+
+        return run_cpu
+
+    from cocoa_jax import envs
+    from cocoa_jax.evaluation import evaluate
+
+    env = envs.make(task.env_name, task.env_version, solver_iterations=cfg.solver_iterations,
+                    ls_iterations=cfg.ls_iterations)
+
+    def run_mjx(pp, keys):
+        res = evaluate(env, apply, pp, keys, cfg.eval_episodes, batch_ndim=2)
+        return np.asarray(res.returns), np.asarray(res.scores)
+
+    return run_mjx

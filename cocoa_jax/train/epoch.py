@@ -1,0 +1,136 @@
+"""One compiled epoch: ``jit(vmap_seeds(scan_periods(collect ► scan_updates(sample ► update))))``.
+
+The per-seed carry is the agent state plus, for algorithms with model rollouts (``Algorithm.collect``),
+a ring buffer of model rows; the whole carry is checkpointed. An epoch of ``steps`` updates runs
+``steps / collect.every`` periods: each period rolls the model out once (for all seeds in one vmapped
+call), pushes the rows into the buffer, then scans ``every`` updates on mixed real/model batches. The
+period count is a scan length shared by every seed, so no per-seed ``lax.cond`` runs both branches.
+Without rollouts an epoch is one scan of ``steps`` updates on dataset batches.
+
+Seed i's randomness in epoch e is ``fold_in(seed_key_i, e)`` (:func:`epoch_keys`), so a run resumed from
+a checkpoint continues to exactly the results of an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from cocoa_jax import algos, data as data_lib
+from cocoa_jax.data.ring import RingBuffer, ring_init, ring_push, ring_sample
+
+
+@struct.dataclass
+class Carry:
+    """What one seed carries from epoch to epoch (a leading seed axis on every leaf in the trainer)."""
+
+    agent: Any  # the algorithm's state
+    buffer: RingBuffer | None = None  # model rows (Algorithm.collect); None: the dataset alone
+
+
+def scan_mean_metrics(step: Callable, state, xs, unroll: int = 1):
+    """``lax.scan`` of ``step(state, x) -> (state, metrics)`` over ``xs``; returns the metrics' mean.
+
+    The mean is kept as a running float32 sum in the carry. Stacking the per-step metrics instead
+    writes each of them into a ``[steps]`` buffer on every update, which is one dynamic-update-slice
+    kernel per metric on the GPU (10 of IQL's ~100 kernels per update).
+    """
+    n = jax.tree.leaves(xs)[0].shape[0]
+    _, m_shapes = jax.eval_shape(step, state, jax.tree.map(lambda x: x[0], xs))
+    zeros = jax.tree.map(lambda m: jnp.zeros(m.shape, jnp.float32), m_shapes)
+
+    def body(carry, x):
+        st, acc = carry
+        st, m = step(st, x)
+        return (st, jax.tree.map(lambda a, v: a + v.astype(jnp.float32), acc, m)), None
+
+    (state, acc), _ = jax.lax.scan(body, (state, zeros), xs, unroll=unroll)
+    return state, jax.tree.map(lambda a: a / n, acc)
+
+
+def epoch_keys(seed_keys: jax.Array, epoch: int) -> jax.Array:
+    """``[S]`` keys of one epoch: ``fold_in(seed_key_i, epoch)``."""
+    return jax.vmap(jax.random.fold_in, in_axes=(0, None))(seed_keys, epoch)
+
+
+def dataset_rows(algo: algos.Algorithm, agent, data: data_lib.Batch, anchors, key: jax.Array, n: int):
+    """``n`` dataset rows drawn uniformly, with their anchors under +COCOA: the precomputed ones
+    (``anchors``, a ``DatasetAnchors``) or, without them, computed on the fly."""
+    idx = data_lib.uniform_rows(key, data.observations.shape[0], n)
+    b = jax.tree.map(lambda x: x[idx], data)
+    if anchors is not None:
+        anc, nxt = anchors.take(idx)
+        return algos.AnchoredBatch(b.observations, b.actions, b.rewards, b.next_observations, b.terminals, anc, nxt)
+    if algo.config.cocoa:
+        return algos.with_anchors(b, algo.anchor_fn, agent.cocoa, jax.random.fold_in(key, 1))
+    return b
+
+
+def mixed_rows(algo: algos.Algorithm, carry: Carry, data, anchors, key: jax.Array, batch_size: int):
+    """A batch of ``round(batch_size · real_ratio)`` dataset rows followed by model rows from the buffer."""
+    n_real = round(batch_size * algo.collect.real_ratio)
+    k_real, k_model = jax.random.split(key)
+    real = dataset_rows(algo, carry.agent, data, anchors, k_real, n_real)
+    model = ring_sample(carry.buffer, k_model, batch_size - n_real)
+    return jax.tree.map(lambda a, b: jnp.concatenate([a, b.astype(a.dtype)]), real, model)
+
+
+def init_buffer(algo: algos.Algorithm, agent_one, data: data_lib.Batch) -> RingBuffer | None:
+    """An empty model buffer for one seed, its rows shaped as ``collect.rollout`` makes them."""
+    if algo.collect is None:
+        return None
+    rows, _ = jax.eval_shape(algo.collect.rollout, agent_one, data, jax.random.key(0))
+    return ring_init(jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), rows),
+                     algo.collect.capacity)
+
+
+def _updates(algo: algos.Algorithm, batch_fn: Callable, agent, keys: jax.Array):
+    """Scan ``update(state, batch_fn(state, k_batch), k_update)`` over ``keys``; mean metrics."""
+
+    def body(st, k):
+        k_idx, k_up = jax.random.split(k)
+        return algo.update(st, batch_fn(st, k_idx), k_up)
+
+    return scan_mean_metrics(body, agent, keys)
+
+
+def _periods(algo: algos.Algorithm, carry: Carry, data, anchors, key: jax.Array, steps: int, batch_size: int):
+    """``steps / every`` periods of (rollout ► push ► ``every`` updates on mixed batches)."""
+    every = algo.collect.every
+    update_keys = jax.random.split(key, steps).reshape(steps // every, every)
+    collect_keys = jax.random.split(jax.random.fold_in(key, 1), steps // every)
+
+    def period(c: Carry, xs):
+        k_collect, ks = xs
+        rows, valid = algo.collect.rollout(c.agent, data, k_collect)
+        c = c.replace(buffer=ring_push(c.buffer, rows, valid))
+        agent, m = _updates(algo, lambda st, k: mixed_rows(algo, c.replace(agent=st), data, anchors, k, batch_size),
+                            c.agent, ks)
+        return c.replace(agent=agent), m
+
+    carry, m = jax.lax.scan(period, carry, (collect_keys, update_keys))
+    metrics = jax.tree.map(lambda x: x.mean(0), m)  # equal-sized periods: the mean over all updates
+    return carry, {**metrics, "model_rows": carry.buffer.size.astype(jnp.float32)}
+
+
+@functools.lru_cache(maxsize=16)
+def make_epoch_fn(algo: algos.Algorithm, steps: int, batch_size: int, with_anchors: bool):
+    """``epoch(carry[S], data, anchors[S] | None, keys[S]) -> (carry, mean metrics[S])``, jitted; the
+    dataset is shared by the seeds (never copied per seed) and the carry is donated."""
+    if algo.collect is not None and steps % algo.collect.every:
+        raise ValueError(f"steps_per_epoch={steps} must be a multiple of the algorithm's rollout period "
+                         f"({algo.collect.every} updates)")
+
+    def one_seed(carry: Carry, data: data_lib.Batch, anchors, key):
+        if algo.collect is not None:
+            return _periods(algo, carry, data, anchors, key, steps, batch_size)
+        batch_fn = lambda st, k: dataset_rows(algo, st, data, anchors, k, batch_size)
+        agent, metrics = _updates(algo, batch_fn, carry.agent, jax.random.split(key, steps))
+        return carry.replace(agent=agent), metrics
+
+    anchors_axis = 0 if with_anchors else None
+    return jax.jit(jax.vmap(one_seed, in_axes=(0, None, anchors_axis, 0)), donate_argnums=0)

@@ -1,0 +1,342 @@
+"""``train()``: set up → restore → epochs → finish, for S seeds of one algorithm in one program per epoch.
+
+Data flow::
+
+    task / file ──► RawDataset ──► Transitions (the algorithm's convention) ──► device Batch
+                                 └► Transitions (stored_next) ──► models.cocoa_models ──► CocoaState [S]  (+COCOA)
+    init [S] ──► epoch.make_epoch_fn: jit(vmap_S(scan(collect ► scan(sample ► update)))) ──► curve / last-k
+    snapshots ──► curve.make_evaluator ──► logs, resume.checkpoint_tree ──► orbax
+
+Orbax checkpoints every ``checkpoint_every`` epochs and at the end (atomic); logs are per-seed
+JSONL/CSV and TensorBoard, with the resolved config saved next to them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import logging
+import pathlib
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cocoa_jax import algos, data as data_lib
+from cocoa_jax.cocoa.pipeline import FitInterrupted
+from cocoa_jax.run_io import CheckpointStore, RunLogger, atomic_write_json, jsonable, plot_learning_curves
+from cocoa_jax.sharding import SeedSharding, seed_sharding
+from cocoa_jax.train import curve, models, resume
+from cocoa_jax.train.config import TrainConfig
+from cocoa_jax.train.dataset import load_raw, prepare_transitions
+from cocoa_jax.train.epoch import Carry, epoch_keys, init_buffer, make_epoch_fn
+from cocoa_jax.train.progress import RunClock, headline, progress_bar
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class RunKeys:
+    """Seed i's init and training keys depend only on (cfg.seed, first_seed + i), so any seed can be rerun
+    alone (num_seeds=1, first_seed=i) with the same results. Snapshot (epoch e, seed g) is evaluated with
+    ``fold_in(fold_in(eval, e), g)``; seed g's COCOA models come from ``fold_in(seed_root_g, 2)``."""
+
+    init: jax.Array  # [S]
+    train: jax.Array  # [S]
+    cocoa: jax.Array  # [S]
+    eval: jax.Array  # one key
+    global_seeds: jax.Array  # [S] int32
+
+    @classmethod
+    def of(cls, cfg: TrainConfig) -> "RunKeys":
+        root = jax.random.key(cfg.seed)
+        global_seeds = jnp.arange(cfg.num_seeds) + cfg.first_seed
+        seed_roots = jax.vmap(lambda i: jax.random.fold_in(root, i))(global_seeds)
+        child = lambda j: jax.vmap(lambda k: jax.random.fold_in(k, j))(seed_roots)
+        return cls(init=child(0), train=child(1), cocoa=child(2), eval=jax.random.fold_in(root, 2**31 - 1),
+                   global_seeds=global_seeds)
+
+
+@dataclasses.dataclass(frozen=True)
+class Setup:
+    """What stays fixed through a call: the resolved config, the data, the compiled pieces."""
+
+    cfg: TrainConfig
+    workdir: pathlib.Path
+    algo: algos.Algorithm
+    store: CheckpointStore
+    placement: SeedSharding
+    keys: RunKeys
+    data: data_lib.Batch  # on the device, shared by the seeds
+    anchors: Any  # DatasetAnchors [S] (+COCOA, precomputed) or None
+    epoch_fn: Callable
+    run_eval: Callable
+    record: dict  # config.json: the config, the data's and the models' provenance, the devices
+
+    @property
+    def last_k(self) -> int:
+        return min(self.cfg.last_k, self.cfg.epochs)
+
+
+@dataclasses.dataclass
+class RunState:
+    """What the epochs change: the seeds' carry, the last-k actors, the curve group, the log rows."""
+
+    carry: Carry  # [S]
+    snapshots: Any  # [last_k, S] actors
+    group: curve.CurveGroup
+    history: list[dict]  # every epoch's row so far
+    held: list[dict]  # rows waiting for their curve group's scores
+    logger: RunLogger | None = None
+
+
+@functools.lru_cache(maxsize=16)
+def _init_fn(algo: algos.Algorithm):
+    return jax.jit(jax.vmap(algo.init))
+
+
+def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = True,
+          stop_after: int | None = None, time_budget_s: float | None = None) -> dict[str, Any]:
+    """Train (or resume) a run in ``workdir``; returns the summary (also written to summary.json).
+
+    ``stop_after``: return after this many epochs of this call (the run stays resumable) — to fit a
+    long run into limited time slots, and for the kill/resume test.
+
+    ``time_budget_s``: return, resumable, at the first epoch boundary where another epoch as slow as
+    the slowest so far (its evaluation included) would end past this many seconds of the call (data
+    loading and COCOA fitting count). The pending learning-curve group is scored first (a snapshot's
+    score does not depend on when or with whom it is evaluated), so the last checkpoint holds no
+    curve snapshots: the smallest a run gets, to carry between machines. Its evaluation and the save
+    come on top of the budget.
+    """
+    clock = RunClock(budget_s=time_budget_s)
+    workdir = pathlib.Path(workdir).expanduser()
+    workdir.mkdir(parents=True, exist_ok=True)
+    try:
+        setup, carry = _set_up(cfg, workdir, clock, progress)
+    except FitInterrupted as e:
+        log.info("time budget of %.0f s: stopping before the %s ensemble (the finished ones are saved)",
+                 time_budget_s, e.stage)
+        return {"complete": False, "epoch": 0, "workdir": str(workdir), "stopped_before": f"{e.stage} ensemble"}
+    run = _restore(setup, carry, clock)
+    atomic_write_json(workdir / "config.json", setup.record)
+    end_epoch = cfg.epochs if stop_after is None else min(cfg.epochs, clock.start_epoch + stop_after)
+    end_epoch = _epochs(setup, run, clock, end_epoch, progress)
+    if end_epoch < setup.cfg.epochs:  # stopped early; the last epoch is saved
+        return {"complete": False, "epoch": end_epoch, "workdir": str(workdir)}
+    return _finish(setup, run, clock)
+
+
+def _set_up(cfg: TrainConfig, workdir: pathlib.Path, clock: RunClock, progress: bool) -> tuple[Setup, Carry]:
+    """Data, keys, the guarded run directory, the frozen models, the algorithm, its initial carry."""
+    raw, source = load_raw(cfg)
+    log.info("data: %s", source)
+    transitions, data_info = prepare_transitions(cfg, raw)
+    data_info["source"] = source
+    obs_dim, act_dim = transitions.observations.shape[1], transitions.actions.shape[1]
+    placement = seed_sharding(cfg.num_seeds, enabled=cfg.shard_seeds)
+    device_data = placement.replicated(data_lib.to_device(transitions))
+    keys = RunKeys.of(cfg)
+    algo_cfg = cfg.algo_config()
+    store = CheckpointStore(workdir / "checkpoints")
+    cfg = curve.resolve_eval_group(
+        cfg, workdir, lambda: curve.actor_bytes(models.run_algorithm(cfg.algo, obs_dim, act_dim, algo_cfg)))
+    resume.check_resume_config(cfg, workdir, store, data_info["sha256"])
+
+    cocoa_state, cocoa_info = None, {}
+    if cfg.cocoa:
+        t0 = time.perf_counter()
+        # Within a time budget, an ensemble is not started unless one as long as the longest so far still fits.
+        cocoa_state, cocoa_info = models.cocoa_models(cfg, raw, keys.cocoa, store, progress,
+                                                      lambda stage, longest_s: clock.past_budget(longest_s))
+        cocoa_state = placement.seeds(cocoa_state)
+        clock.add("cocoa_fit_s", time.perf_counter() - t0)
+    algo = models.run_algorithm(cfg.algo, obs_dim, act_dim, algo_cfg, cfg.cocoa_pipeline.seeker if cfg.cocoa else None)
+    carry = _initial_carry(algo, keys, cocoa_state, device_data, placement)
+    anchors = None
+    if cfg.cocoa and cfg.precompute_anchors:
+        log.info("precomputing the anchors of %d rows for %d seeds", device_data.observations.shape[0], cfg.num_seeds)
+        t0 = time.perf_counter()
+        anchors = placement.seeds(models.dataset_anchors(algo.anchor_fn, cocoa_state, device_data, progress))
+        clock.add("anchors_s", time.perf_counter() - t0)
+    record = {"train": jsonable(cfg), "algo": jsonable(algo_cfg), "data": data_info, "cocoa": cocoa_info,
+              "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
+              "seed_devices": placement.num_devices}
+    setup = Setup(cfg=cfg, workdir=workdir, algo=algo, store=store, placement=placement, keys=keys,
+                  data=device_data, anchors=anchors,
+                  epoch_fn=make_epoch_fn(algo, cfg.steps_per_epoch, cfg.batch_size, anchors is not None),
+                  run_eval=curve.make_evaluator(cfg, data_lib.parse_task(cfg.task), algo), record=record)
+    return setup, carry
+
+
+def _initial_carry(algo: algos.Algorithm, keys: RunKeys, cocoa_state, data, placement: SeedSharding) -> Carry:
+    agent = placement.seeds(_init_fn(algo)(keys.init, cocoa_state))
+    buffer = init_buffer(algo, jax.tree.map(lambda x: x[0], agent), data)
+    if buffer is not None:
+        n = keys.init.shape[0]
+        buffer = placement.seeds(jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape).copy(), buffer))
+    return Carry(agent=agent, buffer=buffer)
+
+
+def _restore(setup: Setup, carry: Carry, clock: RunClock) -> RunState:
+    """The run as the last checkpoint left it (or as it starts); the logs are cut back to the last row
+    written (rows waiting for their group's scores are rewritten)."""
+    cfg = setup.cfg
+    actor0 = setup.algo.policy_params(carry.agent).actor
+    snapshots = jax.tree.map(lambda x: jnp.zeros((setup.last_k,) + x.shape, x.dtype), actor0)
+    eval_epochs = cfg.eval_epochs()
+    group = curve.CurveGroup(cfg.eval_group, actor0, last_epoch=eval_epochs[-1] if eval_epochs else 0)
+    run = RunState(carry=carry, snapshots=snapshots, group=group, history=[], held=[])
+    restored = setup.store.restore_latest(resume.restore_template(cfg, carry, snapshots, group.buffer))
+    if restored is not None:
+        tree, meta = restored
+        refill = lambda full, part: full.at[:part.shape[0]].set(part)
+        agent = tree["states"].replace(cocoa=carry.agent.cocoa)
+        run.carry = setup.placement.seeds(Carry(agent=agent, buffer=tree.get("buffer")))
+        run.snapshots = jax.tree.map(refill, snapshots, tree["snapshots"])
+        group.buffer = jax.tree.map(refill, group.buffer, tree["curve"])
+        group.epochs = list(meta["pending_evals"])
+        run.history = meta["history"]
+        clock.start_epoch, clock.earlier = meta["epoch"], meta["cost"]
+        log.info("resumed from epoch %d", clock.start_epoch)
+    written_epoch = group.epochs[0] - 1 if group.epochs else clock.start_epoch
+    run.held = [row for row in run.history if row["epoch"] > written_epoch]
+    run.logger = RunLogger(setup.workdir, cfg.num_seeds, resume_epoch=written_epoch)
+    return run
+
+
+def _epochs(setup: Setup, run: RunState, clock: RunClock, end_epoch: int, progress: bool) -> int:
+    """Train epochs ``start + 1 .. end_epoch`` (fewer if the time budget runs out); the last epoch trained."""
+    cfg = setup.cfg
+    bar = progress_bar(progress, cfg.epochs, clock.start_epoch, f"{cfg.algo}{'+cocoa' if cfg.cocoa else ''} {cfg.task}")
+    try:
+        for epoch in range(clock.start_epoch + 1, end_epoch + 1):
+            t0 = time.perf_counter()
+            metrics = _one_epoch(setup, run, clock, epoch)
+            if bar is not None:
+                _show(bar, metrics, run.history)
+            if epoch > clock.start_epoch + 1:
+                clock.slowest_epoch_s = max(clock.slowest_epoch_s, time.perf_counter() - t0)
+            stopping = epoch < end_epoch and clock.past_budget(clock.slowest_epoch_s)
+            if stopping:
+                log.info("time budget of %.0f s: stopping after epoch %d", clock.budget_s, epoch)
+                end_epoch = epoch
+                if run.group.epochs:
+                    _score_group(setup, run, clock)
+                    _write_held(run)
+            if epoch % cfg.checkpoint_every == 0 or epoch == end_epoch:
+                _save(setup, run, clock, epoch)
+            if stopping:
+                break
+    finally:
+        if bar is not None:
+            bar.close()
+        run.logger.close()
+    return end_epoch
+
+
+def _one_epoch(setup: Setup, run: RunState, clock: RunClock, epoch: int) -> dict:
+    """One compiled epoch for every seed, then its snapshots, its log row and any curve group it fills."""
+    cfg = setup.cfg
+    t0 = time.perf_counter()
+    run.carry, metrics = setup.epoch_fn(run.carry, setup.data, setup.anchors, epoch_keys(setup.keys.train, epoch))
+    metrics = jax.device_get(metrics)
+    clock.add("compile_s" if epoch == clock.start_epoch + 1 else "train_s", time.perf_counter() - t0)
+
+    actor = setup.algo.policy_params(run.carry.agent).actor
+    slot = epoch - (cfg.epochs - setup.last_k) - 1  # position in the last-k window, if inside it
+    if slot >= 0:
+        run.snapshots = jax.tree.map(lambda buf, x: buf.at[slot].set(x), run.snapshots, actor)
+    row = {"epoch": epoch, "metrics": {k: np.asarray(v).tolist() for k, v in metrics.items()}}
+    run.history.append(row)
+    run.held.append(row)
+    if epoch in cfg.eval_epochs():
+        run.group.add(epoch, actor)
+    if run.group.full_at(epoch):
+        _score_group(setup, run, clock)
+    if not run.group.epochs:  # nothing waits for scores
+        _write_held(run)
+    return metrics
+
+
+def _score_group(setup: Setup, run: RunState, clock: RunClock) -> None:
+    """Evaluate the pending curve group in one call and fill in its rows' scores (they are all held)."""
+    t0 = time.perf_counter()
+    group = run.group
+    # MJX: the whole buffer (one compiled shape; spare slots are free at this batch). CPU: cost grows
+    # with episodes, so only the pending slots.
+    n = group.size if setup.cfg.resolved_backend(jax.default_backend()) == "mjx" else len(group.epochs)
+    stacked = curve.stacked_policy(jax.tree.map(lambda b: b[:n], group.buffer),
+                                   setup.algo.policy_params(run.carry.agent))
+    returns, scores = setup.run_eval(stacked, curve.eval_keys(setup.keys.eval, group.epochs, n,
+                                                              setup.keys.global_seeds))  # [n, S, E]
+    clock.add("eval_s", time.perf_counter() - t0)
+    slot = {e: j for j, e in enumerate(group.epochs)}
+    for row in run.held:
+        if row["epoch"] in slot:
+            row["score"] = scores[slot[row["epoch"]]].mean(-1).tolist()
+            row["return"] = returns[slot[row["epoch"]]].mean(-1).tolist()
+    group.epochs = []
+
+
+def _write_held(run: RunState) -> None:
+    """The held rows go to the logs, in order (call when nothing waits for scores)."""
+    for r in run.held:
+        run.logger.write(r)
+    run.held.clear()
+
+
+def _save(setup: Setup, run: RunState, clock: RunClock, epoch: int) -> None:
+    tree = resume.checkpoint_tree(run.carry, run.snapshots, run.group.buffer,
+                                  resume.filled_snapshots(setup.cfg, epoch), len(run.group.epochs))
+    setup.store.save(epoch, tree, {"epoch": epoch, "history": run.history, "pending_evals": run.group.epochs,
+                                   "cost": clock.run_cost(epoch)})
+
+
+def _show(bar, metrics: dict, history: list[dict]) -> None:
+    bar.update(1)
+    post = {"loss": f"{headline(metrics):.3g}"}
+    scored = [h for h in history if "score" in h]
+    if scored:
+        post["score"] = f"{np.mean(scored[-1]['score']):.1f}"
+    bar.set_postfix(post)
+
+
+def _finish(setup: Setup, run: RunState, clock: RunClock) -> dict[str, Any]:
+    """The paper's metric (the last k epochs' policies, evaluated together in one call), CORL's "best",
+    summary.json and the plot."""
+    cfg, last_k = setup.cfg, setup.last_k
+    t0 = time.perf_counter()
+    # MJX: in the curve groups' compiled shape when the window fits (spare slots are free at this batch,
+    # and a second shape would compile the evaluator again); a snapshot's score does not depend on it.
+    n = last_k
+    if cfg.resolved_backend(jax.default_backend()) == "mjx" and run.group.size > last_k:
+        n = run.group.size
+    actors = jax.tree.map(lambda b: jnp.concatenate([b, jnp.zeros((n - last_k,) + b.shape[1:], b.dtype)]),
+                          run.snapshots)
+    stacked = curve.stacked_policy(actors, setup.algo.policy_params(run.carry.agent))
+    window = list(range(cfg.epochs - last_k + 1, cfg.epochs + 1))
+    _, scores = setup.run_eval(stacked, curve.eval_keys(setup.keys.eval, window, n, setup.keys.global_seeds))
+    last_scores = scores[:last_k]  # [K, S, E]
+    clock.add("eval_s", time.perf_counter() - t0)
+    per_seed = last_scores.mean(axis=(0, 2))
+    # CORL's "best": each seed's maximum over every evaluation (curve and last k), then the seed mean.
+    every_eval = [h["score"] for h in run.history if h.get("score") is not None] + list(last_scores.mean(axis=2))
+    best_per_seed = np.max(np.asarray(every_eval, np.float64), axis=0)
+    summary = {
+        "complete": True,
+        "algo": cfg.algo, "cocoa": cfg.cocoa, "task": cfg.task, "num_seeds": cfg.num_seeds,
+        "epochs": cfg.epochs, "steps_per_epoch": cfg.steps_per_epoch,
+        "last_k": last_k, "last_k_score_per_seed": per_seed.tolist(),
+        "last_k_score_mean": float(per_seed.mean()), "last_k_score_std": float(per_seed.std()),
+        "last_k_score_per_epoch": last_scores.mean(axis=2).tolist(),  # [K, S]
+        "best_score_per_seed": best_per_seed.tolist(), "best_score_mean": float(best_per_seed.mean()),
+        "best_score_std": float(best_per_seed.std()),
+        "data": setup.record["data"], **clock.summary(cfg.epochs, cfg.steps_per_epoch),
+        "workdir": str(setup.workdir),
+    }
+    atomic_write_json(setup.workdir / "summary.json", summary)
+    plot_learning_curves(run.history, summary, setup.workdir / "learning_curve.png")
+    return summary

@@ -1,0 +1,129 @@
+"""The trainer's model-rollout path and its compile count, on a toy algorithm with a rollout hook.
+
+The toy is BC with a ``make_collect``: every 5 updates it "rolls out" 8 rows from dataset states with the
+current actor (rewards 100 mark them as model rows; a random quarter is dropped, as terminated rows
+are), into a per-seed ring of 20 rows that wraps within the run. Batches are 25 % dataset rows.
+"""
+
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cocoa_jax import algos, data
+from cocoa_jax.algos import bc
+from cocoa_jax.networks import NetConfig
+from cocoa_jax.run_io import CheckpointStore
+from cocoa_jax.train import TrainConfig, train
+from cocoa_jax.train.models import run_algorithm
+from tests.test_train import _rows, write_tiny_hopper
+
+EVERY, ROWS, CAPACITY, REAL_RATIO = 5, 8, 20, 0.25
+TRACES = {"update": 0, "rollout": 0}
+
+
+def _make_update(config, act_dim):
+    inner = bc.make_update(config, act_dim)
+
+    def update(state, batch, key):
+        TRACES["update"] += 1  # Python runs this only while tracing
+        state, m = inner(state, batch, key)
+        return state, {**m, "model_share": jnp.mean(batch.rewards >= 100.0)}
+
+    return update
+
+
+def _make_collect(config, obs_dim, act_dim, anchor_fn):
+    act = bc.make_act(config, act_dim, anchor_fn)
+
+    def rollout(state, dataset, key):
+        TRACES["rollout"] += 1
+        k_idx, k_keep = jax.random.split(key)
+        obs = dataset.observations[data.uniform_rows(k_idx, dataset.observations.shape[0], ROWS)]
+        a = act(bc.policy_params(state), obs)
+        rows = data.Batch(obs, a, jnp.full((ROWS,), 100.0), obs + 0.1 * a.sum(-1, keepdims=True), jnp.zeros(ROWS))
+        return rows, jax.random.bernoulli(k_keep, 0.75, (ROWS,))
+
+    return algos.ModelRollouts(every=EVERY, capacity=CAPACITY, real_ratio=REAL_RATIO, rollout=rollout)
+
+
+TOY = types.SimpleNamespace(RUN_DEFAULTS=algos.RunDefaults(epochs=4, eval_episodes=2), init=bc.init,
+                            make_update=_make_update, make_act=bc.make_act, policy_params=bc.policy_params,
+                            make_collect=_make_collect)
+algos.register("toy_rollouts", TOY, algos.BCConfig)
+
+
+@pytest.fixture(scope="module")
+def hopper_file(tmp_path_factory):
+    return write_tiny_hopper(tmp_path_factory.mktemp("data") / "hopper_medium-v2.hdf5")
+
+
+def _cfg(path, **kw):
+    base = dict(algo="toy_rollouts", task="hopper-medium-v2", num_seeds=2, epochs=4, steps_per_epoch=10,
+                batch_size=16, eval_every=2, last_k=1, checkpoint_every=1, eval_backend="cpu", dataset=str(path),
+                algo_overrides=(("lr", 1e-3), ("net", NetConfig(hidden_dims=(16, 16)))))
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _final(cfg, workdir):
+    """The last checkpoint's states and model buffer, restored with the trainer's own layout."""
+    algo = run_algorithm(cfg.algo, 11, 3, cfg.algo_config())
+    states = jax.eval_shape(jax.vmap(algo.init), jax.random.split(jax.random.key(0), cfg.num_seeds))
+    one = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), states)
+    rows, _ = jax.eval_shape(algo.collect.rollout, one, data.Batch(*(jax.ShapeDtypeStruct((600,) + s, jnp.float32)
+                                                                     for s in ((11,), (3,), (), (11,), ()))),
+                             jax.random.key(0))
+    ring = data.ring_init(jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), rows), CAPACITY)
+    ring = jax.tree.map(lambda x: jax.ShapeDtypeStruct((cfg.num_seeds,) + x.shape, x.dtype), ring)
+    actor = jax.eval_shape(lambda s: algo.policy_params(s).actor, states)
+
+    def shapes(meta):
+        stack = lambda n: jax.tree.map(lambda x: jax.ShapeDtypeStruct((n,) + x.shape, x.dtype), actor)
+        taken = min(cfg.last_k, max(0, meta["epoch"] - (cfg.epochs - cfg.last_k)))
+        return {"states": states, "buffer": ring, "snapshots": stack(taken), "curve": stack(len(meta["pending_evals"]))}
+
+    tree, meta = CheckpointStore(workdir / "checkpoints").restore_latest(shapes)
+    return tree, meta
+
+
+def test_rollout_buffer_resumes_identically_and_mixes_batches(hopper_file, tmp_path):
+    cfg = _cfg(hopper_file)
+    straight = train(cfg, tmp_path / "straight", progress=False)
+    train(cfg, tmp_path / "resumed", progress=False, stop_after=3)
+    part, meta = _final(cfg, tmp_path / "resumed")
+    assert meta["epoch"] == 3
+    buf = part["buffer"]
+    # 6 rollouts of 8 rows, a quarter dropped: more rows than the ring holds, so it has wrapped.
+    kept = np.asarray(buf.size)
+    assert np.all(kept == CAPACITY) and np.all(np.asarray(buf.data.rewards) == 100.0)
+    resumed = train(cfg, tmp_path / "resumed", progress=False)
+    assert _rows(tmp_path / "resumed") == _rows(tmp_path / "straight")
+    assert resumed["last_k_score_per_seed"] == straight["last_k_score_per_seed"]
+    a, _ = _final(cfg, tmp_path / "straight")
+    b, _ = _final(cfg, tmp_path / "resumed")
+    jax.tree.map(np.testing.assert_array_equal, a, b)  # agent states and model buffers, bitwise
+    # Each batch: round(16 · 0.25) = 4 dataset rows, then 12 model rows.
+    for row in _rows(tmp_path / "straight"):
+        np.testing.assert_allclose(row["metrics"]["model_share"], [12 / 16] * 2, rtol=1e-6)
+        assert row["metrics"]["model_rows"][0] <= CAPACITY
+    assert _rows(tmp_path / "straight")[-1]["metrics"]["model_rows"] == [CAPACITY] * 2
+
+
+def test_the_epoch_compiles_once_per_run(hopper_file, tmp_path):
+    cfg = _cfg(hopper_file, algo_overrides=(("lr", 2e-3), ("net", NetConfig(hidden_dims=(16, 16)))))  # uncached
+    before = dict(TRACES)
+    train(cfg, tmp_path / "run", progress=False, stop_after=1)
+    after_first = dict(TRACES)
+    # One trace of the compiled epoch: the update twice (the metrics' shapes, then the scan body), the
+    # rollout twice (the model buffer's row shapes, then the period scan).
+    assert {k: after_first[k] - before[k] for k in TRACES} == {"update": 2, "rollout": 2}
+    train(cfg, tmp_path / "run", progress=False)  # epochs 2-4, resumed in the same process
+    assert TRACES == after_first  # no retrace, neither of the update nor of the rollout
+
+
+def test_rollout_period_must_divide_the_epoch(hopper_file, tmp_path):
+    with pytest.raises(ValueError, match="multiple of the algorithm's rollout period"):
+        train(_cfg(hopper_file, steps_per_epoch=7), tmp_path / "bad", progress=False)
