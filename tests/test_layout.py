@@ -12,7 +12,7 @@ import pathlib
 PACKAGE = pathlib.Path(__file__).resolve().parent.parent / "cocoa_jax"
 MAX_FUNCTION_LINES = 100
 LAYERS = (
-    ("prng", "run_io", "sharding", "chunks"),  # utilities
+    ("prng", "run_io", "sharding", "chunks", "optim"),  # utilities
     ("data",),
     ("envs",),
     ("networks",),

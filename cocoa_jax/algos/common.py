@@ -24,6 +24,7 @@ from flax import struct
 
 from cocoa_jax.data.buffer import Batch
 from cocoa_jax.networks import NetConfig, network_defaults
+from cocoa_jax.optim import TrainState, adam, init_train_state, sgd_step  # noqa: F401 (the algorithms' toolkit)
 
 Array = jax.Array
 Metrics = dict[str, Array]
@@ -89,33 +90,8 @@ class AlgoConfig:
 
 
 # --------------------------------------------------------------------------------------------------
-# Train state and one SGD step
+# The per-epoch cosine LR (train states and the SGD step: cocoa_jax.optim)
 # --------------------------------------------------------------------------------------------------
-
-
-@struct.dataclass
-class TrainState:
-    """Params and optimiser state of one network. The optax transformation itself lives in the update
-    closure (rebuilt from the config), so the state is a plain pytree of arrays."""
-
-    params: Any
-    opt_state: Any
-
-
-def init_train_state(params: Any, tx: optax.GradientTransformation) -> TrainState:
-    return TrainState(params, tx.init(params))
-
-
-def sgd_step(ts: TrainState, tx: optax.GradientTransformation, loss_fn: Callable, *args) -> tuple[TrainState, Any]:
-    """One optimiser step on ``loss_fn(params, *args) -> (loss, aux)``; only ``ts.params`` is differentiated."""
-    (_, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(ts.params, *args)
-    updates, opt_state = tx.update(grads, ts.opt_state, ts.params)
-    return TrainState(optax.apply_updates(ts.params, updates), opt_state), aux
-
-
-def adam(lr: float | optax.Schedule) -> optax.GradientTransformation:
-    # optax defaults equal torch Adam defaults (b1 0.9, b2 0.999, eps 1e-8); no clipping, no weight decay.
-    return optax.adam(lr)
 
 
 def cosine_per_epoch(lr: float, num_epochs: int, steps_per_epoch: int) -> optax.Schedule:

@@ -35,7 +35,7 @@ from flax import struct
 
 from cocoa_jax import envs as envs_lib
 from cocoa_jax import networks
-from cocoa_jax.algos.common import TrainState, adam, init_train_state, sgd_step
+from cocoa_jax.optim import TrainState, adam, init_train_state, sgd_step
 from cocoa_jax.algos.sac_common import (
     alpha_value,
     init_alpha,

@@ -31,6 +31,7 @@ from flax import struct
 
 from cocoa_jax.cocoa.reverse_rollout import ReverseTransitions
 from cocoa_jax.networks import LN_EPS, Linear
+from cocoa_jax.optim import TrainState, init_train_state, sgd_step
 from cocoa_jax.prng import seed_keys
 
 Array = jax.Array
@@ -76,10 +77,7 @@ class SeekerConfig:
         return AnchorSeeker(act_dim, self.hidden_dims, self.layernorm, self.max_action)
 
 
-@struct.dataclass
-class SeekerTrainState:
-    params: Any
-    opt_state: Any
+SeekerTrainState = TrainState  # the seeker's params and Adam state
 
 
 @struct.dataclass
@@ -120,7 +118,7 @@ def make_seeker_trainer(cfg: SeekerConfig, obs_dim: int, act_dim: int):
 
     def init_fn(key: Array) -> SeekerTrainState:
         params = net.init(key, jnp.zeros((1, obs_dim)))
-        return SeekerTrainState(params, tx.init(params))
+        return init_train_state(params, tx)
 
     def loss_fn(params, obs, act):
         return jnp.mean((net.apply(params, obs) - act) ** 2)
@@ -134,9 +132,11 @@ def make_seeker_trainer(cfg: SeekerConfig, obs_dim: int, act_dim: int):
         batches = order[: nb * cfg.batch_size].reshape(nb, cfg.batch_size)
 
         def step(s, idx):
-            loss, g = jax.value_and_grad(loss_fn)(s.params, data.obs[idx], data.action[idx])
-            upd, opt = tx.update(g, s.opt_state, s.params)
-            return SeekerTrainState(optax.apply_updates(s.params, upd), opt), loss
+            def batch_loss(p):
+                loss = loss_fn(p, data.obs[idx], data.action[idx])
+                return loss, loss
+
+            return sgd_step(s, tx, batch_loss)
 
         new, losses = jax.lax.scan(step, state, batches)
         new = jax.tree.map(lambda a, b: jnp.where(active, a, b), new, state)

@@ -36,6 +36,8 @@ from cocoa_jax.dynamics.ensemble import (
     apply_network,
     init_params,
 )
+from cocoa_jax import optim
+from cocoa_jax.optim import sgd_step
 from cocoa_jax.prng import key_batch_shape, seed_keys
 
 Array = jax.Array
@@ -206,17 +208,18 @@ def run_epoch(
 
     optimizer = make_optimizer(config)
 
-    def sgd(carry, batch):
-        params, opt_state = carry
+    def sgd(ts, batch):
         r, m = batch
         x = (inputs[r] - state.scaler_mean) / state.scaler_std
-        loss, grads = jax.value_and_grad(lambda p: ensemble_loss(config, p, x, targets[r], m))(params)
-        updates, opt_state = optimizer.update(grads, opt_state, params)
-        return (optax.apply_updates(params, updates), opt_state), loss
 
-    (params, opt_state), losses = jax.lax.scan(
-        sgd, (state.params, state.opt_state), (rows, mask), unroll=scan_unroll
-    )
+        def batch_loss(p):
+            loss = ensemble_loss(config, p, x, targets[r], m)
+            return loss, loss
+
+        return sgd_step(ts, optimizer, batch_loss)
+
+    ts, losses = jax.lax.scan(sgd, optim.TrainState(state.params, state.opt_state), (rows, mask), unroll=scan_unroll)
+    params, opt_state = ts.params, ts.opt_state
 
     # --- holdout, per-member snapshots, early-stopping counter ---
     new_loss = holdout_mse(params, state, inputs, targets)
