@@ -19,6 +19,8 @@ flags.DEFINE_integer("num_seeds", 2, "Vmapped seeds per run.")
 flags.DEFINE_integer("epochs", 8, "Epochs per run.")
 flags.DEFINE_integer("steps_per_epoch", 250, "Updates per epoch.")
 flags.DEFINE_integer("dataset_size", 20_000, "Transitions of the generated demo dataset.")
+flags.DEFINE_string("compilation_cache", None, "JAX's persistent compilation cache directory (default: the "
+                    "training CLI's, ~/.cache/cocoa_jax/xla; '' turns it off): a second demo skips most compiles.")
 
 
 def _dataset() -> tuple[str, pathlib.Path, str]:
@@ -39,6 +41,9 @@ def _dataset() -> tuple[str, pathlib.Path, str]:
 def main(argv):
     del argv
     logging.getLogger("absl").setLevel(logging.WARNING)
+    from experiments.xla_env import DEFAULT_COMPILATION_CACHE, use_compilation_cache
+
+    use_compilation_cache(DEFAULT_COMPILATION_CACHE if FLAGS.compilation_cache is None else FLAGS.compilation_cache)
     from cocoa_jax.cocoa.anchor_seeker import SeekerConfig
     from cocoa_jax.cocoa.pipeline import CocoaPipelineConfig
     from cocoa_jax.train import TrainConfig, train
