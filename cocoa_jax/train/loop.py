@@ -145,14 +145,7 @@ def _set_up(cfg: TrainConfig, workdir: pathlib.Path, clock: RunClock, progress: 
         cfg, workdir, lambda: curve.actor_bytes(models.run_algorithm(cfg.algo, obs_dim, act_dim, algo_cfg)))
     resume.check_resume_config(cfg, workdir, store, data_info["sha256"])
 
-    cocoa_state, cocoa_info = None, {}
-    if cfg.cocoa:
-        t0 = time.perf_counter()
-        # Within a time budget, an ensemble is not started unless one as long as the longest so far still fits.
-        cocoa_state, cocoa_info = models.cocoa_models(cfg, raw, keys.cocoa, store, progress,
-                                                      lambda stage, longest_s: clock.past_budget(longest_s))
-        cocoa_state = placement.seeds(cocoa_state)
-        clock.add("cocoa_fit_s", time.perf_counter() - t0)
+    cocoa_state, cocoa_info = _frozen_models(cfg, raw, keys, store, placement, clock, progress)
     algo = models.run_algorithm(cfg.algo, obs_dim, act_dim, algo_cfg, cfg.cocoa_pipeline.seeker if cfg.cocoa else None)
     carry = _initial_carry(algo, keys, cocoa_state, device_data, placement)
     anchors = None
@@ -169,6 +162,19 @@ def _set_up(cfg: TrainConfig, workdir: pathlib.Path, clock: RunClock, progress: 
                   epoch_fn=make_epoch_fn(algo, cfg.steps_per_epoch, cfg.batch_size, anchors is not None),
                   run_eval=curve.make_evaluator(cfg, data_lib.parse_task(cfg.task), algo), record=record)
     return setup, carry
+
+
+def _frozen_models(cfg: TrainConfig, raw, keys: RunKeys, store: CheckpointStore, placement: SeedSharding,
+                   clock: RunClock, progress: bool):
+    """+COCOA: the seeds' frozen models (fitted, restored or reused) and their record; alone: (None, {})."""
+    if not cfg.cocoa:
+        return None, {}
+    t0 = time.perf_counter()
+    # Within a time budget, an ensemble is not started unless one as long as the longest so far still fits.
+    cocoa_state, info = models.cocoa_models(cfg, raw, keys.cocoa, store, progress,
+                                            lambda stage, longest_s: clock.past_budget(longest_s))
+    clock.add("cocoa_fit_s", time.perf_counter() - t0)
+    return placement.seeds(cocoa_state), info
 
 
 def _initial_carry(algo: algos.Algorithm, keys: RunKeys, cocoa_state, data, placement: SeedSharding) -> Carry:
