@@ -162,6 +162,19 @@ def test_evaluate_cpu_matches_a_hand_rolled_gymnasium_loop():
     workers = evaluate_cpu("hopper", _const_policy, params, key, 2, max_steps=40, num_workers=2)
     np.testing.assert_array_equal(workers["returns"], inproc["returns"])
     np.testing.assert_array_equal(workers["lengths"], inproc["lengths"])
+    # Workers kept up between calls (a run's evaluator): each call resets their envs with its own seeds.
+    from cocoa_jax.evaluation.cpu import EnvWorkers
+
+    other_key = jax.random.key(4)
+    fresh = evaluate_cpu("hopper", _const_policy, params, other_key, 2, max_steps=40, num_workers=0)
+    assert not np.array_equal(fresh["returns"], inproc["returns"])
+    with EnvWorkers(2) as pool:
+        for k, want in ((key, inproc), (other_key, fresh), (key, inproc)):
+            got = evaluate_cpu("hopper", _const_policy, params, k, 2, max_steps=40, workers=pool)
+            np.testing.assert_array_equal(got["returns"], want["returns"])
+            np.testing.assert_array_equal(got["lengths"], want["lengths"])
+        assert pool.size == 2
+    assert pool.size == 0  # closed with the block
 
 
 def test_per_policy_keys_make_each_policy_independent_of_its_batch():

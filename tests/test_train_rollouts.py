@@ -52,7 +52,26 @@ def _make_collect(config, obs_dim, act_dim, anchor_fn):
 TOY = types.SimpleNamespace(RUN_DEFAULTS=algos.RunDefaults(epochs=4, eval_episodes=2), init=bc.init,
                             make_update=_make_update, make_act=bc.make_act, policy_params=bc.policy_params,
                             make_collect=_make_collect)
-algos.register("toy_rollouts", TOY, algos.BCConfig)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def toy_registered():
+    """The toy is registered for this module's tests only (others check the registry's contents)."""
+    from cocoa_jax.algos import registry
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setitem(registry._MODULES, "toy_rollouts", TOY)
+        mp.setitem(registry.CONFIGS, "toy_rollouts", algos.BCConfig)
+        yield
+
+
+def test_register_checks_the_module():
+    with pytest.raises(ValueError, match=r"lacks \['make_update'\]"):
+        algos.register("broken", types.SimpleNamespace(**{k: v for k, v in vars(TOY).items() if k != "make_update"}),
+                       algos.BCConfig)
+    with pytest.raises(ValueError, match="AlgoConfig subclass"):
+        algos.register("broken", TOY, dict)
+    assert "broken" not in algos.registered() and "toy_rollouts" in algos.registered()
 
 
 @pytest.fixture(scope="module")

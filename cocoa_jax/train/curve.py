@@ -12,6 +12,7 @@ import dataclasses
 import functools
 import json
 import math
+import os
 import pathlib
 from typing import Callable
 
@@ -93,28 +94,36 @@ def policy_apply(algo: algos.Algorithm):
     return apply
 
 
-def make_evaluator(cfg: TrainConfig, task: data_lib.Task, algo: algos.Algorithm):
-    """``run_eval(policy_params [K, S], keys [K, S]) -> (returns, scores)`` as numpy ``[K, S, E]``,
-    in MJX or gymnasium's C MuJoCo (``cfg.eval_backend``)."""
-    apply = policy_apply(algo)
-    if cfg.resolved_backend(jax.default_backend()) == "cpu":
-        from cocoa_jax.evaluation.cpu import evaluate_cpu
+class Evaluator:
+    """``run_eval(policy_params [K, S], keys [K, S]) -> (returns, scores)`` as numpy ``[K, S, E]``, in
+    MJX or in gymnasium's C MuJoCo (``cfg.eval_backend``); ``close()`` ends the C evaluator's worker
+    processes, which stay up between the run's evaluations."""
 
-        def run_cpu(pp, keys):
-            out = evaluate_cpu(task.env_name, apply, pp, keys, cfg.eval_episodes, version=task.env_version,
-                               batch_ndim=2)
-            return np.asarray(out["returns"]), np.asarray(out["scores"])
+    def __init__(self, cfg: TrainConfig, task: data_lib.Task, algo: algos.Algorithm):
+        self.cfg, self.task, self.apply = cfg, task, policy_apply(algo)
+        self.backend = cfg.resolved_backend(jax.default_backend())
+        self._workers = None
+        if self.backend == "mjx":
+            from cocoa_jax import envs
 
-        return run_cpu
+            self._env = envs.make(task.env_name, task.env_version, solver_iterations=cfg.solver_iterations,
+                                  ls_iterations=cfg.ls_iterations)
 
-    from cocoa_jax import envs
-    from cocoa_jax.evaluation import evaluate
+    def __call__(self, pp, keys) -> tuple[np.ndarray, np.ndarray]:
+        if self.backend == "mjx":
+            from cocoa_jax.evaluation import evaluate
 
-    env = envs.make(task.env_name, task.env_version, solver_iterations=cfg.solver_iterations,
-                    ls_iterations=cfg.ls_iterations)
+            res = evaluate(self._env, self.apply, pp, keys, self.cfg.eval_episodes, batch_ndim=2)
+            return np.asarray(res.returns), np.asarray(res.scores)
+        from cocoa_jax.evaluation.cpu import EnvWorkers, evaluate_cpu
 
-    def run_mjx(pp, keys):
-        res = evaluate(env, apply, pp, keys, cfg.eval_episodes, batch_ndim=2)
-        return np.asarray(res.returns), np.asarray(res.scores)
+        if self._workers is None and math.prod(keys.shape[:2]) * self.cfg.eval_episodes > 16:
+            self._workers = EnvWorkers(os.cpu_count() or 1)  # more than a few episodes: worker processes
+        out = evaluate_cpu(self.task.env_name, self.apply, pp, keys, self.cfg.eval_episodes,
+                           version=self.task.env_version, batch_ndim=2, workers=self._workers)
+        return np.asarray(out["returns"]), np.asarray(out["scores"])
 
-    return run_mjx
+    def close(self) -> None:
+        if self._workers is not None:
+            self._workers.close()
+            self._workers = None

@@ -5,7 +5,7 @@ Data flow::
     task / file ──► RawDataset ──► Transitions (the algorithm's convention) ──► device Batch
                                  └► Transitions (stored_next) ──► models.cocoa_models ──► CocoaState [S]  (+COCOA)
     init [S] ──► epoch.make_epoch_fn: jit(vmap_S(scan(collect ► scan(sample ► update)))) ──► curve / last-k
-    snapshots ──► curve.make_evaluator ──► logs, resume.checkpoint_tree ──► orbax
+    snapshots ──► curve.Evaluator ──► logs, resume.checkpoint_tree ──► orbax
 
 Orbax checkpoints every ``checkpoint_every`` epochs and at the end (atomic); logs are per-seed
 JSONL/CSV and TensorBoard, with the resolved config saved next to them.
@@ -72,7 +72,7 @@ class Setup:
     data: data_lib.Batch  # on the device, shared by the seeds
     anchors: Any  # DatasetAnchors [S] (+COCOA, precomputed) or None
     epoch_fn: Callable
-    run_eval: Callable
+    run_eval: curve.Evaluator
     record: dict  # config.json: the config, the data's and the models' provenance, the devices
 
     @property
@@ -120,13 +120,16 @@ def train(cfg: TrainConfig, workdir: str | pathlib.Path, *, progress: bool = Tru
         log.info("time budget of %.0f s: stopping before the %s ensemble (the finished ones are saved)",
                  time_budget_s, e.stage)
         return {"complete": False, "epoch": 0, "workdir": str(workdir), "stopped_before": f"{e.stage} ensemble"}
-    run = _restore(setup, carry, clock)
-    atomic_write_json(workdir / "config.json", setup.record)
-    end_epoch = cfg.epochs if stop_after is None else min(cfg.epochs, clock.start_epoch + stop_after)
-    end_epoch = _epochs(setup, run, clock, end_epoch, progress)
-    if end_epoch < setup.cfg.epochs:  # stopped early; the last epoch is saved
-        return {"complete": False, "epoch": end_epoch, "workdir": str(workdir)}
-    return _finish(setup, run, clock)
+    try:
+        run = _restore(setup, carry, clock)
+        atomic_write_json(workdir / "config.json", setup.record)
+        end_epoch = cfg.epochs if stop_after is None else min(cfg.epochs, clock.start_epoch + stop_after)
+        end_epoch = _epochs(setup, run, clock, end_epoch, progress)
+        if end_epoch < setup.cfg.epochs:  # stopped early; the last epoch is saved
+            return {"complete": False, "epoch": end_epoch, "workdir": str(workdir)}
+        return _finish(setup, run, clock)
+    finally:
+        setup.run_eval.close()
 
 
 def _set_up(cfg: TrainConfig, workdir: pathlib.Path, clock: RunClock, progress: bool) -> tuple[Setup, Carry]:
@@ -160,7 +163,7 @@ def _set_up(cfg: TrainConfig, workdir: pathlib.Path, clock: RunClock, progress: 
     setup = Setup(cfg=cfg, workdir=workdir, algo=algo, store=store, placement=placement, keys=keys,
                   data=device_data, anchors=anchors,
                   epoch_fn=make_epoch_fn(algo, cfg.steps_per_epoch, cfg.batch_size, anchors is not None),
-                  run_eval=curve.make_evaluator(cfg, data_lib.parse_task(cfg.task), algo), record=record)
+                  run_eval=curve.Evaluator(cfg, data_lib.parse_task(cfg.task), algo), record=record)
     return setup, carry
 
 
