@@ -31,9 +31,12 @@ class SeedSharding:
         return 1 if self.mesh is None else self.mesh.devices.size
 
     def seeds(self, tree: Any) -> Any:
-        """Put every leaf's leading (seed) axis across the mesh."""
+        """Put every leaf's leading (seed) axis across the mesh; without one, commit it to the default
+        device. Arrays restored from a checkpoint come back committed, and a compiled program's inputs'
+        placement is part of it: a resumed run must hand the epoch the placement a fresh run does, or it
+        compiles again (and misses the persistent compilation cache)."""
         if self.mesh is None:
-            return tree
+            return jax.device_put(tree, jax.devices()[0])
         return jax.device_put(tree, NamedSharding(self.mesh, PartitionSpec("seed")))
 
     def replicated(self, tree: Any) -> Any:

@@ -5,6 +5,8 @@ current actor (rewards 100 mark them as model rows; a random quarter is dropped,
 are), into a per-seed ring of 20 rows that wraps within the run. Batches are 25 % dataset rows.
 """
 
+import contextlib
+import logging
 import types
 
 import jax
@@ -131,16 +133,40 @@ def test_rollout_buffer_resumes_identically_and_mixes_batches(hopper_file, tmp_p
     assert _rows(tmp_path / "straight")[-1]["metrics"]["model_rows"] == [CAPACITY] * 2
 
 
+@contextlib.contextmanager
+def _captured(logger_name: str):
+    """The log records of ``logger_name`` (and below) while the block runs."""
+    records = []
+    handler = logging.Handler(logging.DEBUG)
+    handler.emit = records.append
+    logger = logging.getLogger(logger_name)
+    old_level = logger.level
+    logger.addHandler(handler)
+    logger.setLevel(logging.DEBUG)
+    try:
+        yield records
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(old_level)
+
+
 def test_the_epoch_compiles_once_per_run(hopper_file, tmp_path):
     cfg = _cfg(hopper_file, algo_overrides=(("lr", 2e-3), ("net", NetConfig(hidden_dims=(16, 16)))))  # uncached
     before = dict(TRACES)
-    train(cfg, tmp_path / "run", progress=False, stop_after=1)
+    with jax.log_compiles(True), _captured("jax") as first:
+        train(cfg, tmp_path / "run", progress=False, stop_after=1)
+    assert any("one_seed" in r.getMessage() for r in first)  # the log does show the epoch compiling
     after_first = dict(TRACES)
     # One trace of the compiled epoch: the update twice (the metrics' shapes, then the scan body), the
     # rollout twice (the model buffer's row shapes, then the period scan).
     assert {k: after_first[k] - before[k] for k in TRACES} == {"update": 2, "rollout": 2}
-    train(cfg, tmp_path / "run", progress=False)  # epochs 2-4, resumed in the same process
+    with jax.log_compiles(True), _captured("jax") as records:
+        train(cfg, tmp_path / "run", progress=False)  # epochs 2-4, resumed in the same process
     assert TRACES == after_first  # no retrace, neither of the update nor of the rollout
+    # ... and no recompile of the epoch: the restored carry is placed as a fresh one is (a program's input
+    # placement is part of it, and of its persistent-cache key).
+    compiled = [r.getMessage() for r in records if "one_seed" in r.getMessage()]
+    assert compiled == [], compiled
 
 
 def test_rollout_period_must_divide_the_epoch(hopper_file, tmp_path):
