@@ -23,6 +23,11 @@ from cocoa_jax.envs.locomotion import parse_env_name
 from cocoa_jax.evaluation.mjx import _flatten_lead, flat_policy_keys  # shared params and key handling
 
 
+# Evaluations of at most this many episodes step their envs in the calling process: starting workers
+# (each imports jax and mujoco, seconds apiece) would cost more.
+IN_PROCESS_EPISODES = 16
+
+
 class _EnvChunk:
     """A group of C envs stepped in lock-step; finished envs stay put (no autoreset)."""
 
@@ -139,14 +144,15 @@ def evaluate_cpu(name: str, policy_apply, params, key: jax.Array, num_episodes: 
     returns numpy arrays ``returns``, ``lengths``, ``scores`` of shape ``[*lead, E]``.
 
     ``num_workers``: worker processes; default all cores (or ``workers.size``), or none (0: step every
-    env in this process) for at most 16 episodes. ``workers``: processes kept up between calls
+    env in this process) for at most ``IN_PROCESS_EPISODES`` episodes. ``workers``: processes kept up between calls
     (:class:`EnvWorkers`); without them, this call starts its own and ends them."""
     name, version = parse_env_name(name, version)
     flat, lead = _flatten_lead(params, batch_ndim)
     n, e = math.prod(lead), num_episodes
     total = n * e
     if num_workers is None:
-        num_workers = 0 if total <= 16 else (workers.size if workers is not None else (os.cpu_count() or 1))
+        num_workers = 0 if total <= IN_PROCESS_EPISODES else (workers.size if workers is not None
+                                                               else (os.cpu_count() or 1))
     num_workers = min(num_workers, total, workers.size) if workers is not None else min(num_workers, total)
     key, per_policy = flat_policy_keys(key, lead)
     if per_policy:  # policy i's episodes depend only on its own key

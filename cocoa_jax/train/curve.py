@@ -115,10 +115,10 @@ class Evaluator:
 
             res = evaluate(self._env, self.apply, pp, keys, self.cfg.eval_episodes, batch_ndim=2)
             return np.asarray(res.returns), np.asarray(res.scores)
-        from cocoa_jax.evaluation.cpu import EnvWorkers, evaluate_cpu
+        from cocoa_jax.evaluation.cpu import IN_PROCESS_EPISODES, EnvWorkers, evaluate_cpu
 
-        if self._workers is None and math.prod(keys.shape[:2]) * self.cfg.eval_episodes > 16:
-            self._workers = EnvWorkers(os.cpu_count() or 1)  # more than a few episodes: worker processes
+        if self._workers is None and math.prod(keys.shape[:2]) * self.cfg.eval_episodes > IN_PROCESS_EPISODES:
+            self._workers = EnvWorkers(os.cpu_count() or 1)
         out = evaluate_cpu(self.task.env_name, self.apply, pp, keys, self.cfg.eval_episodes,
                            version=self.task.env_version, batch_ndim=2, workers=self._workers)
         return np.asarray(out["returns"]), np.asarray(out["scores"])

@@ -79,6 +79,11 @@ class Setup:
     def last_k(self) -> int:
         return min(self.cfg.last_k, self.cfg.epochs)
 
+    @functools.cached_property
+    def eval_epochs(self) -> frozenset[int]:
+        """The epochs whose actors join the learning curve."""
+        return frozenset(self.cfg.eval_epochs())
+
 
 @dataclasses.dataclass
 class RunState:
@@ -195,8 +200,7 @@ def _restore(setup: Setup, carry: Carry, clock: RunClock) -> RunState:
     cfg = setup.cfg
     actor0 = setup.algo.policy_params(carry.agent).actor
     snapshots = jax.tree.map(lambda x: jnp.zeros((setup.last_k,) + x.shape, x.dtype), actor0)
-    eval_epochs = cfg.eval_epochs()
-    group = curve.CurveGroup(cfg.eval_group, actor0, last_epoch=eval_epochs[-1] if eval_epochs else 0)
+    group = curve.CurveGroup(cfg.eval_group, actor0, last_epoch=max(setup.eval_epochs, default=0))
     run = RunState(carry=carry, snapshots=snapshots, group=group, history=[], held=[])
     restored = setup.store.restore_latest(resume.restore_template(cfg, carry, snapshots, group.buffer))
     if restored is not None:
@@ -261,7 +265,7 @@ def _one_epoch(setup: Setup, run: RunState, clock: RunClock, epoch: int) -> dict
     row = {"epoch": epoch, "metrics": {k: np.asarray(v).tolist() for k, v in metrics.items()}}
     run.history.append(row)
     run.held.append(row)
-    if epoch in cfg.eval_epochs():
+    if epoch in setup.eval_epochs:
         run.group.add(epoch, actor)
     if run.group.full_at(epoch):
         _score_group(setup, run, clock)
@@ -276,7 +280,7 @@ def _score_group(setup: Setup, run: RunState, clock: RunClock) -> None:
     group = run.group
     # MJX: the whole buffer (one compiled shape; spare slots are free at this batch). CPU: cost grows
     # with episodes, so only the pending slots.
-    n = group.size if setup.cfg.resolved_backend(jax.default_backend()) == "mjx" else len(group.epochs)
+    n = group.size if setup.run_eval.backend == "mjx" else len(group.epochs)
     stacked = curve.stacked_policy(jax.tree.map(lambda b: b[:n], group.buffer),
                                    setup.algo.policy_params(run.carry.agent))
     returns, scores = setup.run_eval(stacked, curve.eval_keys(setup.keys.eval, group.epochs, n,
@@ -321,7 +325,7 @@ def _finish(setup: Setup, run: RunState, clock: RunClock) -> dict[str, Any]:
     # MJX: in the curve groups' compiled shape when the window fits (spare slots are free at this batch,
     # and a second shape would compile the evaluator again); a snapshot's score does not depend on it.
     n = last_k
-    if cfg.resolved_backend(jax.default_backend()) == "mjx" and run.group.size > last_k:
+    if setup.run_eval.backend == "mjx" and run.group.size > last_k:
         n = run.group.size
     actors = jax.tree.map(lambda b: jnp.concatenate([b, jnp.zeros((n - last_k,) + b.shape[1:], b.dtype)]),
                           run.snapshots)
