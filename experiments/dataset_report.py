@@ -4,8 +4,14 @@
 
 ``--dataset`` reads that D4RL-layout file; otherwise the library's dataset for the task is used
 (``cocoa_jax.datagen.registry.get_dataset``: a real D4RL file if one is found, else ours, generated on first
-use). ``--task=all`` reports all 15 tasks of ``cocoa_jax.datagen.targets.TARGETS``. The exit status is 1 if
-any checked row fails. D4RL's numbers: Fu et al. 2020, Farama-Foundation/D4RL.
+use; ``--generator_version`` picks an earlier recipe). ``--task=all`` reports all 15 tasks of
+``cocoa_jax.data.d4rl_targets.TARGETS``. The exit status is 1 if any checked row fails. D4RL's numbers:
+Fu et al. 2020, Farama-Foundation/D4RL.
+
+The JSON (``--out``) carries the command, commit and machine. Its one-table summary goes into a document
+between ``<!-- dataset-report:begin -->`` and ``<!-- dataset-report:end -->``:
+
+    python -m experiments.dataset_report --render=benchmarks/datasets/d4rl_match.json --doc=DATASETS.md [--check]
 """
 
 from __future__ import annotations
@@ -23,7 +29,18 @@ flags.DEFINE_string("task", None, "Task name such as hopper-medium-v2, or 'all' 
 flags.DEFINE_string("dataset", None, "D4RL-layout HDF5 file to report on (default: the library's dataset).")
 flags.DEFINE_integer("size", None, "Transitions of the library's generated dataset (default: its full size).")
 flags.DEFINE_string("out", None, "Write the report as JSON here (optional).")
-flags.mark_flag_as_required("task")
+flags.DEFINE_string("generator_version", None, "An earlier recipe of the library's datasets (default: current).")
+flags.DEFINE_string("render", None, "Instead of measuring: the summary table of this --out JSON.")
+flags.DEFINE_string("doc", None, "With --render: write the table into this document's dataset-report block.")
+flags.DEFINE_bool("check", False, "With --render and --doc: exit 1 if the document's block differs.")
+
+BEGIN, END = "<!-- dataset-report:begin -->", "<!-- dataset-report:end -->"
+SUMMARY_STATS = {  # column -> the comparison row it shows
+    "normalised return": "normalised return mean",
+    "complete episodes": "complete episodes",
+    "mean length": "mean episode length",
+    "transitions": "transitions",
+}
 
 
 def _fmt(x: float) -> str:
@@ -48,13 +65,15 @@ def _dataset_path(task: str) -> tuple[pathlib.Path, str]:
         return path, f"file {path}"
     from cocoa_jax.datagen.registry import default_workers, get_dataset
 
-    return get_dataset(task, size=FLAGS.size, workers=default_workers(FLAGS.size))
+    return get_dataset(
+        task, size=FLAGS.size, workers=default_workers(FLAGS.size), generator_version=FLAGS.generator_version
+    )
 
 
 def report_task(task: str) -> dict:
     """Statistics, comparison rows and a printed table for one task."""
     from cocoa_jax.data import load_task
-    from cocoa_jax.datagen.targets import compare, dataset_statistics, get_target
+    from cocoa_jax.data.d4rl_targets import compare, dataset_statistics, get_target
 
     target = get_target(task)
     path, source = _dataset_path(task)
@@ -77,7 +96,7 @@ def report_task(task: str) -> dict:
 
 
 def _tasks() -> list[str]:
-    from cocoa_jax.datagen.targets import TARGETS, get_target
+    from cocoa_jax.data.d4rl_targets import TARGETS, get_target
 
     if FLAGS.task != "all":
         get_target(FLAGS.task)  # an unknown task fails here, before any generation
@@ -98,9 +117,77 @@ def _report_or_skip(task: str) -> dict:
         return {"task": task, "skipped": str(e), "passed": None}
 
 
+def _cell(row: dict) -> str:
+    mark = {True: "", False: " ✗", None: ""}[row["passed"]]
+    return f"{_fmt(row['ours'])} / {_fmt(row['d4rl'])}{mark}"
+
+
+def summary_table(doc: dict) -> str:
+    """One row per task: ours / D4RL's for each statistic (✗: outside its tolerance), and the verdict."""
+    meta = doc["meta"]
+    lines = [
+        f"`{meta['command']}` at commit `{meta['commit']}` ({meta['machine']}, generator version "
+        f"`{meta['generator_version']}`). Each cell: ours / D4RL v2's; ✗ marks a statistic outside its "
+        "tolerance (return ±3 points, ±5 for medium-replay and medium-expert; episodes, mean length and "
+        "medium-replay size ±20 %).",
+        "",
+        "| task | " + " | ".join(SUMMARY_STATS) + " | verdict |",
+        "|---" * (len(SUMMARY_STATS) + 2) + "|",
+    ]
+    for r in doc["reports"]:
+        if "skipped" in r:
+            lines.append(f"| {r['task']} |" + " |" * len(SUMMARY_STATS) + " skipped |")
+            continue
+        by_name = {row["statistic"]: row for row in r["rows"]}
+        cells = [_cell(by_name[name]) for name in SUMMARY_STATS.values()]
+        lines.append(f"| {r['task']} | " + " | ".join(cells) + f" | {'pass' if r['passed'] else 'FAIL'} |")
+    return "\n".join(lines)
+
+
+def render_into(doc_path: pathlib.Path, table: str, check: bool) -> int:
+    text = doc_path.read_text()
+    if BEGIN not in text or END not in text:
+        raise app.UsageError(f"--doc={doc_path}: no {BEGIN} ... {END} block to write the table into")
+    head, rest = text.split(BEGIN, 1)
+    new = f"{head}{BEGIN}\n{table}\n{END}{rest.split(END, 1)[1]}"
+    if check:
+        if new != text:
+            print(f"{doc_path}: its dataset-report block is not the table of --render={FLAGS.render}")
+            return 1
+        return 0
+    doc_path.write_text(new)
+    return 0
+
+
+def _meta() -> dict:
+    import os
+    import platform
+    import subprocess
+
+    from cocoa_jax.behavior.policy_io import GENERATOR_VERSION
+
+    parts = [f"--task={FLAGS.task}"]
+    parts += [f"--size={FLAGS.size}"] if FLAGS.size is not None else []
+    parts += [f"--dataset={pathlib.Path(FLAGS.dataset).name}"] if FLAGS.dataset is not None else []
+    parts += [f"--generator_version={FLAGS.generator_version}"] if FLAGS.generator_version else []
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    return {
+        "command": "python -m experiments.dataset_report " + " ".join(parts),
+        "commit": commit or "unknown",
+        "machine": f"{platform.machine()} CPU, {os.cpu_count()} cores",
+        "generator_version": FLAGS.generator_version or GENERATOR_VERSION,
+    }
+
+
 def main(argv):
     del argv
     logging.getLogger("absl").setLevel(logging.WARNING)
+    if FLAGS.render is not None:
+        table = summary_table(json.loads(pathlib.Path(FLAGS.render).read_text()))
+        if FLAGS.doc is None:
+            print(table)
+            return 0
+        return render_into(pathlib.Path(FLAGS.doc), table, FLAGS.check)
     if FLAGS.dataset is not None and FLAGS.size is not None:
         raise app.UsageError("--dataset and --size exclude each other: --size picks the library's generated dataset")
     try:
@@ -109,7 +196,8 @@ def main(argv):
         raise app.UsageError(f"--task={FLAGS.task}: {e}") from None
     reports = [_report_or_skip(t) for t in tasks]
     if FLAGS.out:
-        pathlib.Path(FLAGS.out).write_text(json.dumps(reports, indent=2, allow_nan=True) + "\n")
+        doc = {"meta": _meta(), "reports": reports}
+        pathlib.Path(FLAGS.out).write_text(json.dumps(doc, indent=2, allow_nan=True) + "\n")
         print(f"\nwrote {FLAGS.out}")
     return 1 if any(r["passed"] is False for r in reports) else 0
 

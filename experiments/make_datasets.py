@@ -32,6 +32,11 @@ flags.DEFINE_integer(
 )
 flags.DEFINE_bool("check", True, "run the replay check on every dataset")
 flags.DEFINE_string("policy_dir", None, "behaviour policies to collect with (default: the shipped ones)")
+flags.DEFINE_string(
+    "generator_version",
+    None,
+    "an earlier dataset recipe, e.g. cocoa_jax-datasets-1 (default: the current one; see DATASETS.md)",
+)
 flags.DEFINE_string("d4rl_dir", None, "folder of real D4RL files to summarise next to ours (optional)")
 
 
@@ -57,6 +62,7 @@ def _one(task):
         prefer_d4rl=False,
         policy_dir=FLAGS.policy_dir,
         workers=_collect_workers(),
+        generator_version=FLAGS.generator_version,
     )
     row = {"task": task, "path": str(path), "source": source, "generate_s": round(time.time() - t0, 1)}
     row |= dataset_summary(path)

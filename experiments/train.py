@@ -53,6 +53,11 @@ flags.DEFINE_enum("eval_backend", "auto", ["auto", "mjx", "cpu"], "Evaluation si
 flags.DEFINE_integer("solver_iterations", None, "MJX solver iterations for evaluation (default: the XML's).")
 flags.DEFINE_integer("ls_iterations", None, "MJX line-search iterations for evaluation.")
 flags.DEFINE_bool("precompute_anchors", True, "+COCOA: compute anchors of all dataset states once.")
+flags.DEFINE_bool(
+    "normalize_states",
+    False,
+    "standardise observations by the dataset's mean and std (CORL's BC and TD3+BC; model-free, alone)",
+)
 flags.DEFINE_string(
     "cocoa_models_from",
     None,
@@ -187,6 +192,7 @@ def build_config():
         compute_dtype=FLAGS.compute_dtype,
         cocoa_pipeline=CocoaPipelineConfig(dynamics_max_epochs=FLAGS.dynamics_max_epochs),
         cocoa_models_from=FLAGS.cocoa_models_from,
+        normalize_states=FLAGS.normalize_states,
     )
 
 

@@ -47,7 +47,18 @@ flags.DEFINE_bool(
 )
 flags.DEFINE_bool("ship", False, "after training, evaluate in C MuJoCo and ship expert/medium/replay policies")
 flags.DEFINE_bool("ship_only", False, "skip training; select and ship from an existing --out")
-flags.DEFINE_integer("ship_episodes", 10, "C MuJoCo evaluation episodes per checkpoint")
+flags.DEFINE_integer("ship_episodes", 10, "C MuJoCo screening episodes per checkpoint")
+flags.DEFINE_enum(
+    "medium_rule",
+    "d4rl_target",
+    ["d4rl_target", "third_of_expert"],
+    "medium checkpoint: the one matching D4RL v2's medium statistics (generator version 2), or the one "
+    "closest to a third of the expert's return (version 1)",
+)
+flags.DEFINE_integer("medium_candidates", 6, "d4rl_target: checkpoints nearest the target scored in full")
+flags.DEFINE_integer("medium_min_episodes", 100, "d4rl_target: least sampled-action episodes per candidate")
+flags.DEFINE_float("medium_max_se", 1.0, "d4rl_target: more episodes until the standard error (points) is below")
+flags.DEFINE_bool("keep_expert", False, "ship only medium and its replay sequence; keep the shipped expert")
 flags.DEFINE_integer("replay_sequence", 8, "checkpoints shipped for medium-replay regeneration")
 flags.DEFINE_integer("expert_checkpoint", None, "ship this checkpoint as the expert (default: the final one)")
 flags.DEFINE_string("policy_dir", None, "where to ship (default cocoa_jax/behavior/policies)")
@@ -57,7 +68,7 @@ def main(_):
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     if FLAGS.deterministic_gpu:
         logging.info("XLA_FLAGS=%s", use_deterministic_gpu_ops())
-    from cocoa_jax.behavior import sac, select
+    from cocoa_jax.behavior import sac, select, target_select
 
     out = FLAGS.out or f"runs/behavior/{FLAGS.env}"
     if not FLAGS.ship_only:
@@ -98,6 +109,13 @@ def main(_):
             episodes=FLAGS.ship_episodes,
             replay_sequence=FLAGS.replay_sequence,
             expert_checkpoint=FLAGS.expert_checkpoint,
+            medium_rule=FLAGS.medium_rule,
+            target_rule=target_select.TargetRule(
+                candidates=FLAGS.medium_candidates,
+                min_episodes=FLAGS.medium_min_episodes,
+                max_standard_error=FLAGS.medium_max_se,
+            ),
+            keep_expert=FLAGS.keep_expert,
         )
         logging.info("shipped in %.1f s: %s", time.time() - t0, json.dumps(result, indent=1))
 

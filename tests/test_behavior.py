@@ -262,13 +262,16 @@ def test_select_and_ship_expert_is_final_or_the_chosen_stop(tmp_path, monkeypatc
     ]
     monkeypatch.setattr(select, "evaluate_checkpoints", lambda *a, **k: fake)
 
-    final = select.select_and_ship(run, "hopper", policy_dir=tmp_path / "p1", replay_sequence=2)
+    third = dict(medium_rule="third_of_expert")
+    final = select.select_and_ship(run, "hopper", policy_dir=tmp_path / "p1", replay_sequence=2, **third)
     assert (final["expert"]["checkpoint_index"], final["medium"]["checkpoint_index"]) == (4, 1)  # 1200/3 ~ 400
-    stopped = select.select_and_ship(run, "hopper", policy_dir=tmp_path / "p2", replay_sequence=2, expert_checkpoint=3)
+    stopped = select.select_and_ship(
+        run, "hopper", policy_dir=tmp_path / "p2", replay_sequence=2, expert_checkpoint=3, **third
+    )
     assert (stopped["expert"]["checkpoint_index"], stopped["medium"]["checkpoint_index"]) == (3, 2)  # 3000/3 ~ 900
     assert "expert: checkpoint 3" in stopped["expert"]["notes"] and stopped["expert"]["eval_return_mean"] == 3000.0
     assert stopped["replay"]["medium_checkpoint"] == 2 and stopped["replay"]["buffer_rows"] == 200
     _, card = policy_io.load_policy("hopper", "expert", tmp_path / "p2")
     assert card.training_step == 4000
     with pytest.raises(ValueError, match="expert_checkpoint=5: .*0..4"):
-        select.select_and_ship(run, "hopper", policy_dir=tmp_path / "p3", expert_checkpoint=5)
+        select.select_and_ship(run, "hopper", policy_dir=tmp_path / "p3", expert_checkpoint=5, **third)

@@ -238,3 +238,23 @@ def test_our_dir_rule(monkeypatch, tmp_path):
     monkeypatch.setenv("COCOA_JAX_DATASET_DIR", str(tmp_path / "x"))
     assert our_dataset_dir() == tmp_path / "x"
     assert our_dataset_dir(tmp_path / "y") == tmp_path / "y"
+
+
+def test_an_earlier_generator_version_stays_reachable(tmp_path):
+    """Version 1 (medium = a third of the expert) collects from its own policies, into its own file name,
+    with the same collection code: its arrays are those of its policies collected under the current one."""
+    v1 = "cocoa_jax-datasets-1"
+    v1_dir = policy_io.policy_dir_for(v1)
+    assert v1_dir != policy_io.policy_dir_for() and policy_io.GENERATOR_VERSION != v1
+    _, card = policy_io.load_policy("hopper", "medium", v1_dir)
+    assert card.generator_version == v1
+    old, _ = get_dataset("hopper-medium-v2", 1500, tmp_path / "a", progress=False, generator_version=v1)
+    assert old.name == "hopper_medium-v2-n1500-s0-gen1.hdf5"
+    same, _ = get_dataset("hopper-medium-v2", 1500, tmp_path / "b", progress=False, policy_dir=v1_dir)
+    a, b = data.load_d4rl_hdf5(old), data.load_d4rl_hdf5(same)
+    np.testing.assert_array_equal(a.observations, b.observations)
+    np.testing.assert_array_equal(a.actions, b.actions)
+    assert json.loads(a.metadata["recipe"])["generator_version"] == v1
+    assert json.loads(b.metadata["recipe"])["generator_version"] == policy_io.GENERATOR_VERSION
+    with pytest.raises(DatasetError, match="generator_version='cocoa_jax-datasets-0': expected one of"):
+        get_dataset("hopper-medium-v2", 1500, tmp_path / "c", generator_version="cocoa_jax-datasets-0")

@@ -9,8 +9,8 @@ from absl import flags
 from absl.testing import flagsaver
 
 from cocoa_jax import data
-from cocoa_jax.datagen import targets
-from cocoa_jax.datagen.targets import TARGETS, compare, dataset_statistics, get_target, within_absolute
+from cocoa_jax.data import d4rl_targets as targets
+from cocoa_jax.data.d4rl_targets import TARGETS, compare, dataset_statistics, get_target, within_absolute
 
 # Rewards and done flags of the tiny dataset: 3 complete episodes (lengths 2, 3, 1; returns 3, 6, 9),
 # ended by a terminal, a timeout and both at once, then a 2-step tail that the end of the file cuts.
@@ -149,8 +149,23 @@ def test_report_cli_on_a_file(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "| statistic | ours | D4RL v2 | tolerance | pass/fail |" in printed
     assert "| complete episodes | 3 | 0.02 | ±20% (D4RL's × 8e-06, our size / theirs) | FAIL |" in printed
-    (report,) = json.loads(out.read_text())
+    doc = json.loads(out.read_text())
+    (report,) = doc["reports"]
     assert report["statistics"]["complete_episodes"] == 3 and report["passed"] is False
+    assert doc["meta"]["command"] == "python -m experiments.dataset_report --task=hopper-medium-v2 --dataset=tiny.hdf5"
+    # the summary table of that JSON, written into a document's block, and checked against it
+    page = tmp_path / "page.md"
+    page.write_text(f"intro\n{dataset_report.BEGIN}\nold\n{dataset_report.END}\noutro\n")
+    with flagsaver.flagsaver(render=str(out), doc=str(page), check=True):
+        assert dataset_report.main([]) == 1  # the block is stale
+    with flagsaver.flagsaver(render=str(out), doc=str(page), check=False):
+        assert dataset_report.main([]) == 0
+    with flagsaver.flagsaver(render=str(out), doc=str(page), check=True):
+        assert dataset_report.main([]) == 0
+    text = page.read_text()
+    assert text.startswith("intro\n") and text.endswith("outro\n") and "old" not in text
+    # 6 steps, 3 complete episodes, D4RL's 2,186 per 1M scaled to 8e-06 of them: every checked cell fails
+    assert "| hopper-medium-v2 | " in text and "3 / 0.02 ✗" in text and "| FAIL |" in text
     with flagsaver.flagsaver(task="all", dataset=str(path), size=None, out=None):
         with pytest.raises(Exception, match="--task=all"):
             dataset_report.main([])

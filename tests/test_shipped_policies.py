@@ -14,11 +14,18 @@ import pytest
 from cocoa_jax import data
 from cocoa_jax.behavior import policy_io
 from cocoa_jax.behavior.returns import numpy_policy_returns
+from cocoa_jax.data import d4rl_targets
 from cocoa_jax.data.tasks import normalized_score
 from cocoa_jax.datagen import check_dataset, get_dataset
 from cocoa_jax.envs import cpu
 
 SHIPPED = sorted(p.parent.name for p in policy_io.POLICY_DIR.glob("*/expert.json"))
+# every generator version's policy set, the current one first
+VERSIONED = [
+    (version, env)
+    for version, root in policy_io.GENERATOR_VERSIONS.items()
+    for env in sorted(p.parent.name for p in root.glob("*/expert.json"))
+]
 
 
 def test_some_policies_ship_and_fit_the_size_cap():
@@ -26,10 +33,11 @@ def test_some_policies_ship_and_fit_the_size_cap():
     assert policy_io.shipped_policy_bytes() < policy_io.MAX_SHIPPED_BYTES
 
 
-@pytest.mark.parametrize("env", SHIPPED)
-def test_cards_are_consistent(env):
-    expert, e_card = policy_io.load_policy(env, "expert")
-    medium, m_card = policy_io.load_policy(env, "medium")
+@pytest.mark.parametrize("version,env", VERSIONED)
+def test_cards_are_consistent(version, env):
+    root = policy_io.policy_dir_for(version)
+    expert, e_card = policy_io.load_policy(env, "expert", root)
+    medium, m_card = policy_io.load_policy(env, "medium", root)
     gym_env = cpu.make_cpu(env)
     for pol, card in ((expert, e_card), (medium, m_card)):
         assert card.env == env and card.version == "v4" and card.algorithm == "SAC"
@@ -40,14 +48,18 @@ def test_cards_are_consistent(env):
         )
     gym_env.close()
     assert m_card.training_step < e_card.training_step
-    # D4RL's medium: about a third of the expert's return (the closest checkpoint to it)
-    assert 0.2 < m_card.eval_return_mean / e_card.eval_return_mean < 0.5
-    manifest = json.loads((policy_io.POLICY_DIR / env / "replay.json").read_text())
+    if m_card.generator_version == "cocoa_jax-datasets-1":  # a third of the expert's return, the closest one
+        assert 0.2 < m_card.eval_return_mean / e_card.eval_return_mean < 0.5
+    else:  # D4RL's medium data mean, scored on enough episodes (behavior.target_select)
+        target = d4rl_targets.get_target(f"{env}-medium-v2")
+        assert abs(m_card.normalized_score - target.normalized_mean) <= target.return_tolerance
+        assert m_card.eval_episodes >= 100
+    manifest = json.loads((root / env / "replay.json").read_text())
     assert manifest["medium_checkpoint"] == m_card.checkpoint_index
     assert sum(s["steps"] for s in manifest["segments"]) == manifest["buffer_rows"]
     assert manifest["segments"][0]["policy"] == "random"
     for seg in manifest["segments"][1:]:
-        _, card = policy_io.load_policy(env, seg["policy"])  # every segment's policy ships
+        _, card = policy_io.load_policy(env, seg["policy"], root)  # every segment's policy ships
         assert card.checkpoint_index == seg["checkpoint"] < m_card.checkpoint_index
 
 

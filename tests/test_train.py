@@ -399,3 +399,42 @@ def test_cocoa_run_seed_alone_equals_the_vmapped_run(hopper_file, tmp_path, monk
             )
     with pytest.raises(ValueError, match="expected the directory of a \\+COCOA training run"):
         train(_cfg(hopper_file, cocoa_models_from=str(tmp_path / "nowhere"), **kw), tmp_path / "bad", progress=False)
+
+
+def test_normalize_states_standardises_data_and_policy_input(hopper_file, tmp_path):
+    """CORL's `normalize`: the dataset's states standardised by their mean and std + 1e-3, the policy fed
+    the same transform of raw env observations; so BC's training is blind to an offset of the states."""
+    from cocoa_jax.algos import make_algorithm
+    from cocoa_jax.train import load_raw, prepare_transitions
+    from cocoa_jax.train.dataset import normalized_act
+
+    raw = data.load_d4rl_hdf5(hopper_file)
+    shifted = tmp_path / "shifted" / "hopper_medium-v2.hdf5"
+    shifted.parent.mkdir()
+    arrays = {k: getattr(raw, k) for k in ("observations", "actions", "rewards", "terminals", "timeouts")}
+    arrays["observations"] = arrays["observations"] + 5.0
+    arrays["next_observations"] = raw.next_observations + 5.0
+    data.write_d4rl_hdf5(shifted, arrays, {"env_name": "hopper"})
+
+    bc = dict(algo="bc", algo_overrides=TINY_BC, normalize_states=True)
+    t, info = prepare_transitions(_cfg(hopper_file, **bc), load_raw(_cfg(hopper_file, **bc))[0])
+    plain, _ = prepare_transitions(_cfg(hopper_file, algo="bc", algo_overrides=TINY_BC), raw)
+    mean, std = plain.observations.mean(0), plain.observations.std(0) + 1e-3
+    np.testing.assert_allclose(info["state_mean"], mean, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(t.observations, (plain.observations - mean) / std, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(t.next_observations, (plain.next_observations - mean) / std, rtol=1e-4, atol=1e-5)
+
+    algo = make_algorithm("bc", 11, 3, config=_cfg(hopper_file, **bc).algo_config())
+    wrapped = normalized_act(algo, info["state_mean"], info["state_std"])
+    pp = algo.policy_params(algo.init(jax.random.key(0)))
+    obs = jnp.asarray(plain.observations[:5])
+    np.testing.assert_allclose(wrapped.act(pp, obs), algo.act(pp, jnp.asarray(t.observations[:5])), atol=1e-5)
+
+    losses = {}
+    for name, path, norm in (("a", hopper_file, True), ("b", shifted, True), ("raw", shifted, False)):
+        train(_cfg(path, algo="bc", algo_overrides=TINY_BC, normalize_states=norm), tmp_path / name, progress=False)
+        losses[name] = [r["metrics"]["actor_loss"] for r in log_rows(tmp_path / name)]
+    np.testing.assert_allclose(losses["a"], losses["b"], rtol=2e-3)
+    assert not np.allclose(losses["raw"], losses["a"], rtol=2e-2)
+    with pytest.raises(ValueError, match="normalize_states: only for a model-free algorithm alone, not iql\\+COCOA"):
+        TrainConfig(algo="iql", cocoa=True, normalize_states=True)

@@ -14,7 +14,7 @@ from cocoa_jax.data.tasks import get_env_spec
 from cocoa_jax.envs.cpu import make_cpu_env
 
 
-def numpy_policy_returns(
+def numpy_policy_episodes(
     env: str,
     policy: NumpyPolicy | None,
     episodes: int = 10,
@@ -23,14 +23,16 @@ def numpy_policy_returns(
     deterministic: bool = False,
     version: str = "v4",
     max_episode_steps: int = 1000,
-) -> np.ndarray:
-    """Undiscounted returns of ``episodes`` episodes in C MuJoCo (sampled actions unless deterministic),
-    all episodes stepped together. ``policy=None``: uniform random actions (D4RL's REF_MIN recipe)."""
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(returns, lengths)`` of ``episodes`` episodes in C MuJoCo (sampled actions unless deterministic),
+    all episodes stepped together; undiscounted returns, lengths in steps (the time limit included).
+    ``policy=None``: uniform random actions (D4RL's REF_MIN recipe)."""
     spec = get_env_spec(env)
     sims = [make_cpu_env(env, version) for _ in range(episodes)]
     rngs = [np.random.default_rng(np.random.SeedSequence([seed, 99, e])) for e in range(episodes)]
     obs = np.stack([s.reset(seed=int(r.integers(2**31 - 1)))[0] for s, r in zip(sims, rngs)])
     returns = np.zeros(episodes)
+    lengths = np.zeros(episodes, np.int64)
     alive = np.ones(episodes, bool)
     for _ in range(max_episode_steps):
         idx = np.flatnonzero(alive)
@@ -46,9 +48,15 @@ def numpy_policy_returns(
         for j, i in enumerate(idx):
             o2, r, term, _, _ = sims[i].step(act[j].astype(np.float64))
             returns[i] += r
+            lengths[i] += 1
             obs[i] = o2
             if term:
                 alive[i] = False
     for s in sims:
         s.close()
-    return returns
+    return returns, lengths
+
+
+def numpy_policy_returns(env: str, policy: NumpyPolicy | None, episodes: int = 10, **kwargs) -> np.ndarray:
+    """The returns of :func:`numpy_policy_episodes`."""
+    return numpy_policy_episodes(env, policy, episodes, **kwargs)[0]

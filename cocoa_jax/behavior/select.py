@@ -4,9 +4,13 @@ D4RL wiki as quoted in ``Farama-Foundation/D4RL`` issue #119).
 * Every checkpoint is evaluated in gymnasium's C MuJoCo (the simulator the datasets are collected in),
   with sampled actions (the collection policy) and with the mean action.
 * expert = the final checkpoint (default; D4RL's "trained to completion"), or with ``expert_checkpoint``
-  an earlier one, i.e. the run treated as stopped there (recorded in the card); medium = the checkpoint
-  up to the expert whose stochastic return is closest to one third of the expert's (D4RL's
-  early-stopping definition; earliest on ties).
+  an earlier one, i.e. the run treated as stopped there (recorded in the card).
+* medium, ``medium_rule="d4rl_target"`` (default, generator version 2): the checkpoint whose data would
+  match D4RL v2's medium statistics (:mod:`cocoa_jax.behavior.target_select`). ``"third_of_expert"``
+  (version 1): the checkpoint up to the expert whose stochastic return is closest to one third of the
+  expert's, the D4RL wiki's wording (earliest on ties).
+* ``keep_expert``: ship only medium and its replay sequence (a run trained for its medium, e.g. at a lower
+  UTD so that its buffer reaches D4RL's medium-replay size), leaving the shipped expert in place.
 * medium-replay: the run's replay buffer at the medium checkpoint held ``buffer_histogram`` rows per
   producing checkpoint. The buffer itself is too large to ship, so ``replay_sequence`` checkpoints,
   evenly spaced over [0, medium), are shipped, each producer's rows are assigned to the nearest
@@ -25,7 +29,10 @@ import numpy as np
 from cocoa_jax.behavior import policy_io
 from cocoa_jax.behavior.returns import numpy_policy_returns
 from cocoa_jax.behavior.sac import read_log
+from cocoa_jax.behavior.target_select import TargetRule, pick_medium_by_target
 from cocoa_jax.data.tasks import normalized_score
+
+MEDIUM_RULES = ("d4rl_target", "third_of_expert")
 
 
 def _eval_one(args):
@@ -82,6 +89,26 @@ def replay_segments(histogram: list[int], medium: int, num_shipped: int) -> tupl
     return shipped, segments
 
 
+def _choose_medium(run_dir, env, evals, log, expert, medium_rule, target_rule, workers) -> tuple[int, list[dict]]:
+    """The medium checkpoint by ``medium_rule``; under d4rl_target, its full score replaces its screen in
+    ``evals`` (what the card records) and every candidate's goes to ``medium_selection.json``."""
+    if medium_rule == "third_of_expert":
+        return pick_medium(np.array([e["return_mean"] for e in evals]), expert), []
+    paths = [str(run_dir / "checkpoints" / f"ckpt_{e['checkpoint']:04d}.npz") for e in evals[: expert + 1]]
+    rows = [int(sum(log[e["checkpoint"]]["buffer_histogram"])) for e in evals[: expert + 1]]
+    medium, scored = pick_medium_by_target(
+        env, evals[: expert + 1], paths, rows, target_rule or TargetRule(), workers or multiprocessing.cpu_count()
+    )
+    (run_dir / "medium_selection.json").write_text(json.dumps(scored, indent=1))
+    chosen = next(r for r in scored if r["checkpoint"] == medium)
+    evals[medium] = {
+        **evals[medium],
+        **{k: chosen[k] for k in ("return_mean", "return_std", "episodes")},
+        "deterministic_mean": chosen["deterministic_return_mean"],
+    }
+    return medium, scored
+
+
 def select_and_ship(
     run_dir: str | pathlib.Path,
     env: str,
@@ -92,28 +119,38 @@ def select_and_ship(
     workers: int | None = None,
     seed: int = 0,
     expert_checkpoint: int | None = None,
+    medium_rule: str = "d4rl_target",
+    target_rule: TargetRule | None = None,
+    keep_expert: bool = False,
 ) -> dict:
     """Evaluate, pick expert/medium/replay sequence and write them with cards into ``policy_dir``.
 
     ``expert_checkpoint``: ship this checkpoint as the expert instead of the final one (a run whose
     last policies fall, e.g. walker2d past 1.9M steps; see DATASETS.md)."""
+    if medium_rule not in MEDIUM_RULES:
+        raise ValueError(f"medium_rule={medium_rule!r}: expected one of {MEDIUM_RULES}")
     run_dir = pathlib.Path(run_dir)
     log = {line["checkpoint"]: line for line in read_log(run_dir)}
     evals = evaluate_checkpoints(run_dir, env, episodes, workers=workers)
     (run_dir / "cpu_eval.json").write_text(json.dumps(evals, indent=1))
-    returns = np.array([e["return_mean"] for e in evals])
     final = len(evals) - 1
     if expert_checkpoint is not None and not 0 <= expert_checkpoint <= final:
         raise ValueError(f"expert_checkpoint={expert_checkpoint}: {run_dir}/checkpoints holds 0..{final}")
     expert = final if expert_checkpoint is None else expert_checkpoint
-    medium = pick_medium(returns, expert)
+    medium, scored = _choose_medium(run_dir, env, evals, log, expert, medium_rule, target_rule, workers)
     shipped, segments = replay_segments(log[medium]["buffer_histogram"], medium, replay_sequence)
 
     root = pathlib.Path(policy_dir) if policy_dir is not None else policy_io.POLICY_DIR
+    kept = json.loads(policy_io.load_policy(env, "expert", root)[1].to_json()) if keep_expert else None
     env_dir = root / env
     env_dir.mkdir(parents=True, exist_ok=True)
     for old in env_dir.glob("*"):
-        old.unlink()  # a new run replaces the whole set, so replay.json never mixes runs
+        if not (keep_expert and old.stem == "expert"):
+            old.unlink()  # a new run replaces the whole set, so replay.json never mixes runs
+
+    stop_note = (
+        "" if expert == final or keep_expert else f" (expert: checkpoint {expert}, the run treated as stopped there)"
+    )
 
     def ship(index: int, name: str) -> dict:
         src = run_dir / "checkpoints" / f"ckpt_{index:04d}"
@@ -125,17 +162,16 @@ def select_and_ship(
             name=name,
             eval_return_mean=e["return_mean"],
             eval_return_std=e["return_std"],
-            eval_episodes=episodes,
+            eval_episodes=int(e.get("episodes", episodes)),
             normalized_score=float(normalized_score(env, e["return_mean"])),
             deterministic_return_mean=e["deterministic_mean"],
-            notes=f"SAC run {run_dir.name}; checkpoint {index} of {final}"
-            f"{'' if expert == final else f' (expert: checkpoint {expert}, the run treated as stopped there)'}"
-            f"; evaluated in gymnasium C MuJoCo",
+            notes=f"SAC run {run_dir.name}; checkpoint {index} of {final}{stop_note}"
+            f"; medium rule {medium_rule}; evaluated in gymnasium C MuJoCo",
         )
         policy_io.save_policy(policy, card, root)
         return json.loads(card.to_json())
 
-    cards = {"expert": ship(expert, "expert"), "medium": ship(medium, "medium")}
+    cards = {"medium": ship(medium, "medium"), "expert": kept if kept is not None else ship(expert, "expert")}
     for n, s in enumerate(shipped):
         cards[f"replay_{n:02d}"] = ship(s, f"replay_{n:02d}")
     manifest = {
@@ -152,6 +188,7 @@ def select_and_ship(
     return {
         "expert": cards["expert"],
         "medium": cards["medium"],
+        "medium_candidates": scored,
         "replay": manifest,
         "shipped_bytes": total,
         "within_limit": total < policy_io.MAX_SHIPPED_BYTES,

@@ -33,12 +33,14 @@ _STREAM = {"random": 1, "medium": 2, "expert": 3, "medium-replay": 4}
 REPLAY_MANIFEST = "replay.json"
 
 
-def generated_filename(task: Task, size: int | None, seed: int) -> str:
-    """D4RL's basename for the default recipe; size/seed suffixes otherwise (never D4RL's name then)."""
-    if (size is None or size == DEFAULT_SIZE) and seed == 0:
+def generated_filename(task: Task, size: int | None, seed: int, generator_version: str = GENERATOR_VERSION) -> str:
+    """D4RL's basename for the default recipe; size/seed (and earlier generator version) suffixes
+    otherwise (never D4RL's name then)."""
+    older = "" if generator_version == GENERATOR_VERSION else f"-gen{generator_version.rsplit('-', 1)[-1]}"
+    if (size is None or size == DEFAULT_SIZE) and seed == 0 and not older:
         return task.d4rl_filename
     stem = task.d4rl_filename[: -len(".hdf5")]
-    return f"{stem}-n{size if size is not None else 'default'}-s{seed}.hdf5"
+    return f"{stem}-n{size if size is not None else 'default'}-s{seed}{older}.hdf5"
 
 
 def load_replay_manifest(env: str, policy_dir=None) -> dict:
@@ -81,11 +83,13 @@ def replay_budgets(segments: list[dict], iteration_steps: int, size: int | None)
     return budgets
 
 
-def policy_shas(task: Task, policy_dir=None) -> list[str]:
+def policy_shas(task: Task, policy_dir=None, generator_version: str = GENERATOR_VERSION) -> list[str]:
     """sha256 of every policy a dataset is made from (raises PolicyNotShippedError if one is missing)."""
     kind, env = task.kind, task.env.name
     if kind == "random":
         return ["random"]
+    if policy_dir is None:
+        policy_dir = policy_io.policy_dir_for(generator_version)
     if kind in ("medium", "expert"):
         return [policy_io.load_policy(env, kind, policy_dir)[0].sha256()]
     if kind == "medium-expert":
@@ -97,7 +101,14 @@ def policy_shas(task: Task, policy_dir=None) -> list[str]:
     ]
 
 
-def recipe(task: Task, size: int | None, seed: int, max_episode_steps: int, shas: list[str]) -> str:
+def recipe(
+    task: Task,
+    size: int | None,
+    seed: int,
+    max_episode_steps: int,
+    shas: list[str],
+    generator_version: str = GENERATOR_VERSION,
+) -> str:
     """Everything the bytes depend on (num_envs does not: units are seeded by index), as JSON.
     A cached file whose recipe differs is stale."""
     import gymnasium
@@ -106,7 +117,7 @@ def recipe(task: Task, size: int | None, seed: int, max_episode_steps: int, shas
     return json.dumps(
         {
             "generator": "cocoa_jax",
-            "generator_version": GENERATOR_VERSION,
+            "generator_version": generator_version,
             "task": task.name,
             "size": size,
             "seed": seed,
@@ -128,10 +139,13 @@ def build_arrays(
     policy_dir=None,
     progress: Callable[[int], object] | None = None,
     workers: int = 1,
+    generator_version: str = GENERATOR_VERSION,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Collect the arrays of one dataset and its metadata (no file written). ``workers``: collection
-    processes (the arrays do not depend on it)."""
+    processes (the arrays do not depend on it). ``policy_dir`` None: ``generator_version``'s policies."""
     env, kind = task.env.name, task.kind
+    if policy_dir is None and kind != "random":
+        policy_dir = policy_io.policy_dir_for(generator_version)
     if kind not in DATASET_KINDS:
         raise DatasetError(f"task {task.name!r}: cocoa_jax generates only {list(DATASET_KINDS)}, not {kind!r}")
 
@@ -200,10 +214,10 @@ def build_arrays(
         arrays = stitch(parts[0], parts[1], max_size=2 * n)
         meta.update(algorithm="SAC", policy_card=json.dumps(cards, sort_keys=True))
 
-    text = recipe(task, size, seed, max_episode_steps, shas)
+    text = recipe(task, size, seed, max_episode_steps, shas, generator_version)
     meta.update(
         generator="cocoa_jax",
-        generator_version=GENERATOR_VERSION,
+        generator_version=generator_version,
         task=task.name,
         env_name=env,
         env_version=task.env_version,
@@ -228,6 +242,7 @@ def generate(
     policy_dir=None,
     progress: bool | Callable[[int], object] = False,
     workers: int = 1,
+    generator_version: str = GENERATOR_VERSION,
 ) -> pathlib.Path:
     """Generate ``task`` (e.g. ``"hopper-medium-v2"``) into ``path``. ``size``: rows (None: 1M; for
     medium-replay, the buffer's own size; medium-expert: each part, capped at 2x). ``workers``:
@@ -255,6 +270,7 @@ def generate(
             policy_dir=policy_dir,
             progress=callback,
             workers=workers,
+            generator_version=generator_version,
         )
     finally:
         if bar is not None:

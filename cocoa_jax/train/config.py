@@ -58,6 +58,10 @@ class TrainConfig:
     # +COCOA, MOPO, MOBILE: a run directory whose fitted models to reuse instead of fitting them again (they
     # depend only on the data, the pipeline config, --seed and the seed index, not on the algorithm).
     cocoa_models_from: str | None = None
+    # Standardise observations with the dataset's per-dimension mean and std + 1e-3, in the data and in
+    # the policy's input (tinkoff-ai/CORL's `normalize`, on in its BC and TD3+BC; the Kit has none).
+    # Model-free and alone only: model rollouts and anchors live in the raw state space.
+    normalize_states: bool = False
 
     @property
     def needs_frozen_models(self) -> bool:
@@ -75,6 +79,11 @@ class TrainConfig:
         if self.eval_episodes is None:
             object.__setattr__(self, "eval_episodes", defaults.eval_episodes)
         data_lib.parse_task(self.task)
+        if self.normalize_states and self.needs_frozen_models:
+            raise ValueError(
+                f"TrainConfig.normalize_states: only for a model-free algorithm alone, not {self.algo}"
+                f"{'+COCOA' if self.cocoa else ''} (its models and anchors work on raw states)"
+            )
         for name in (
             "num_seeds",
             "epochs",

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 
+import jax.numpy as jnp
 import numpy as np
 
 from cocoa_jax import algos
@@ -31,6 +33,14 @@ def prepare_transitions(cfg: TrainConfig, raw: data_lib.RawDataset) -> tuple[dat
     if defaults.reward_scaling == "return_range":
         t, factor = data_lib.scale_rewards_by_return_range(t)
         info["reward_scale"] = factor
+    if cfg.normalize_states:
+        mean, std = state_moments(t.observations)
+        t = dataclasses.replace(
+            t,
+            observations=normalize(t.observations, mean, std),
+            next_observations=normalize(t.next_observations, mean, std),
+        )
+        info["state_mean"], info["state_std"] = mean.tolist(), std.tolist()
     # What the updates sample from; a resumed run checks it (the file at --dataset may have changed).
     info["sha256"] = fingerprint(
         {
@@ -42,6 +52,29 @@ def prepare_transitions(cfg: TrainConfig, raw: data_lib.RawDataset) -> tuple[dat
         }
     )
     return t, info
+
+
+STATE_STD_EPS = 1e-3  # tinkoff-ai/CORL compute_mean_std(..., eps=1e-3)
+
+
+def state_moments(observations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-dimension mean and std + ``STATE_STD_EPS`` of the dataset's observations (float32)."""
+    obs = np.asarray(observations, np.float64)
+    return obs.mean(0).astype(np.float32), (obs.std(0) + STATE_STD_EPS).astype(np.float32)
+
+
+def normalize(x, mean, std):
+    return (x - mean) / std
+
+
+def normalized_act(algo: algos.Algorithm, mean, std) -> algos.Algorithm:
+    """The algorithm acting on raw observations while its networks see standardised ones."""
+    act, mean, std = algo.act, jnp.asarray(mean), jnp.asarray(std)
+
+    def act_raw(pp, obs, key=None, deterministic=True):
+        return act(pp, normalize(obs, mean, std), key, deterministic)
+
+    return dataclasses.replace(algo, act=act_raw)
 
 
 def fingerprint(arrays: dict[str, np.ndarray]) -> str:

@@ -32,7 +32,7 @@ from cocoa_jax.run_io import CheckpointStore, RunLogger, atomic_write_json, json
 from cocoa_jax.sharding import SeedSharding, seed_sharding
 from cocoa_jax.train import curve, models, resume
 from cocoa_jax.train.config import TrainConfig
-from cocoa_jax.train.dataset import load_raw, prepare_transitions
+from cocoa_jax.train.dataset import load_raw, normalized_act, prepare_transitions
 from cocoa_jax.train.epoch import Carry, epoch_keys, init_buffer, make_epoch_fn
 from cocoa_jax.train.progress import RunClock, headline, progress_bar
 
@@ -172,6 +172,8 @@ def _set_up(cfg: TrainConfig, workdir: pathlib.Path, clock: RunClock, progress: 
 
     cocoa_state, cocoa_info = _frozen_models(cfg, raw, keys, store, placement, clock, progress)
     algo = models.run_algorithm(cfg.algo, obs_dim, act_dim, algo_cfg, cfg.cocoa_pipeline.seeker if cfg.cocoa else None)
+    if cfg.normalize_states:  # evaluation feeds raw observations
+        algo = normalized_act(algo, data_info["state_mean"], data_info["state_std"])
     carry = _initial_carry(algo, keys, cocoa_state, device_data, placement)
     anchors = None
     if cfg.cocoa and cfg.precompute_anchors:

@@ -19,8 +19,9 @@ import math
 
 import numpy as np
 
-from cocoa_jax.data import RawDataset, normalized_score, parse_task
+from cocoa_jax.data.d4rl import RawDataset
 from cocoa_jax.data.errors import DatasetError
+from cocoa_jax.data.tasks import normalized_score, parse_task
 
 RELATIVE_TOLERANCE = 0.2  # episode count, mean episode length, medium-replay size
 WIDE_KINDS = ("medium-replay", "medium-expert")  # ±5 normalised points instead of ±3

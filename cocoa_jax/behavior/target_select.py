@@ -1,0 +1,149 @@
+"""Pick the medium checkpoint of a SAC run so that the medium datasets reproduce D4RL v2's statistics.
+
+D4RL describes its medium policy as stopped early at "about a third of the expert"; its files say
+otherwise (medium raw return / expert raw return: halfcheetah 0.45, hopper 0.40, walker2d 0.58), and no
+finer rule was published. This rule targets the files themselves, from :mod:`cocoa_jax.data.d4rl_targets`:
+
+1. every checkpoint is screened on a few episodes (``select.evaluate_checkpoints``);
+2. the ``candidates`` checkpoints nearest to D4RL's dataset-mean normalised return are scored on at
+   least ``min_episodes`` episodes, more until the standard error is under ``max_standard_error``
+   points (C MuJoCo, sampled actions, as the data are collected), and on ``deterministic_episodes``
+   with the mean action;
+3. a candidate is *in band* when its mean is within the task's tolerance (±3 points) and its mean
+   episode length within 20 % of D4RL's. Among those, the choice prefers a replay buffer (its env steps)
+   within 20 % of D4RL's medium-replay size, then a deterministic return at least the sampled one
+   (D4RL's signature: a deterministic BC beats its medium data), then the mean nearest the target.
+
+No candidate in band raises :class:`NoCheckpointInBand`, which says whether denser checkpoints (the
+curve crosses the band between two saved ones) or another run is needed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import multiprocessing
+
+import numpy as np
+
+from cocoa_jax.behavior import policy_io
+from cocoa_jax.behavior.returns import numpy_policy_episodes
+from cocoa_jax.data.d4rl_targets import RELATIVE_TOLERANCE, get_target
+from cocoa_jax.data.tasks import normalized_score
+
+CHUNK = 50  # episodes per evaluation job (one process steps them together)
+
+
+@dataclasses.dataclass(frozen=True)
+class TargetRule:
+    """How candidates are scored (defaults: the issue's SE < 1 point on 100+ episodes)."""
+
+    candidates: int = 6
+    min_episodes: int = 100
+    max_episodes: int = 1000
+    max_standard_error: float = 1.0  # normalised points
+    deterministic_episodes: int = 20
+    seed: int = 2000  # evaluation noise; the screen uses another stream
+
+
+class NoCheckpointInBand(RuntimeError):
+    """No scored checkpoint meets the medium target."""
+
+
+def _episodes(args) -> tuple[np.ndarray, np.ndarray]:
+    env, path, episodes, seed, deterministic = args
+    policy = policy_io.NumpyPolicy(dict(np.load(path)))
+    return numpy_policy_episodes(env, policy, episodes, seed=seed, deterministic=deterministic)
+
+
+def _run(jobs: list, workers: int) -> list:
+    if workers > 1 and len(jobs) > 1:
+        with multiprocessing.get_context("fork").Pool(min(workers, len(jobs))) as pool:
+            return pool.map(_episodes, jobs)
+    return [_episodes(j) for j in jobs]
+
+
+def score_policy(env: str, path: str, rule: TargetRule, workers: int = 1) -> dict:
+    """Sampled-action returns until SE < ``rule.max_standard_error`` (normalised), and deterministic ones."""
+    returns, lengths, chunk = np.zeros(0), np.zeros(0, np.int64), 0
+    while True:
+        need = rule.min_episodes if not len(returns) else _episodes_needed(returns, env, rule) - len(returns)
+        if need <= 0 or len(returns) >= rule.max_episodes:
+            break
+        n_chunks = math.ceil(min(need, rule.max_episodes - len(returns)) / CHUNK)
+        jobs = [(env, path, CHUNK, rule.seed + chunk + i, False) for i in range(n_chunks)]
+        for r, ln in _run(jobs, workers):
+            returns, lengths = np.concatenate([returns, r]), np.concatenate([lengths, ln])
+        chunk += n_chunks
+    det, _ = _episodes((env, path, rule.deterministic_episodes, rule.seed + 10_000, True))
+    norm = normalized_score(env, returns)
+    return {
+        "episodes": int(len(returns)),
+        "return_mean": float(returns.mean()),
+        "return_std": float(returns.std()),
+        "normalized_mean": float(norm.mean()),
+        "normalized_std": float(norm.std()),
+        "standard_error": float(norm.std(ddof=1) / math.sqrt(len(norm))),
+        "mean_episode_length": float(lengths.mean()),
+        "deterministic_return_mean": float(det.mean()),
+        "deterministic_normalized": float(normalized_score(env, det.mean())),
+    }
+
+
+def _episodes_needed(returns: np.ndarray, env: str, rule: TargetRule) -> int:
+    sd = float(np.std(normalized_score(env, returns), ddof=1))
+    return max(rule.min_episodes, math.ceil((sd / rule.max_standard_error) ** 2) + 1)
+
+
+def judge(score: dict, env: str, env_steps: int) -> dict:
+    """The target checks of one scored checkpoint (``env_steps``: its replay buffer's size)."""
+    medium, replay = get_target(f"{env}-medium-v2"), get_target(f"{env}-medium-replay-v2")
+    gap = score["normalized_mean"] - medium.normalized_mean
+    return {
+        "gap": gap,
+        "return_ok": abs(gap) <= medium.return_tolerance,
+        "length_ok": abs(score["mean_episode_length"] / medium.mean_episode_length - 1) <= RELATIVE_TOLERANCE,
+        "replay_ok": abs(env_steps / replay.transitions - 1) <= RELATIVE_TOLERANCE,
+        "deterministic_ok": score["deterministic_return_mean"] >= score["return_mean"],
+    }
+
+
+def pick_medium_by_target(
+    env: str,
+    screen: list[dict],
+    paths: list[str],
+    env_steps: list[int],
+    rule: TargetRule,
+    workers: int = 1,
+    score_fn=None,
+) -> tuple[int, list[dict]]:
+    """``(chosen checkpoint index, table of every scored candidate)`` among ``screen``'s checkpoints
+    (``score_fn(env, path, rule, workers)``: :func:`score_policy`'s dict)."""
+    target = get_target(f"{env}-medium-v2").normalized_mean
+    screened = np.array([normalized_score(env, e["return_mean"]) for e in screen])
+    order = np.argsort(np.abs(screened - target), kind="stable")[: rule.candidates]
+    table = []
+    for i in sorted(int(j) for j in order):
+        s = (score_fn or score_policy)(env, paths[i], rule, workers)
+        table.append({"checkpoint": i, "env_steps": env_steps[i], **s, **judge(s, env, env_steps[i])})
+    in_band = [r for r in table if r["return_ok"] and r["length_ok"]]
+    if not in_band:
+        raise NoCheckpointInBand(_advice(env, table, target))
+    best = min(in_band, key=lambda r: (not r["replay_ok"], not r["deterministic_ok"], abs(r["gap"])))
+    return best["checkpoint"], table
+
+
+def _advice(env: str, table: list[dict], target: float) -> str:
+    rows = "; ".join(
+        f"checkpoint {r['checkpoint']}: {r['normalized_mean']:.1f} (length {r['mean_episode_length']:.0f})"
+        for r in table
+    )
+    below = [r["checkpoint"] for r in table if r["gap"] < 0]
+    above = [r["checkpoint"] for r in table if r["gap"] > 0]
+    crossing = any(b + 1 == a or a + 1 == b for b in below for a in above)
+    fix = (
+        "the curve crosses the band between neighbouring checkpoints: rerun with a smaller --checkpoint_every"
+        if crossing
+        else "the scored checkpoints never cross the band: train another seed or UTD"
+    )
+    return f"{env}: no medium candidate within the target {target:.1f} (±tolerance, length ±20 %): {rows}. {fix}"

@@ -1,0 +1,147 @@
+"""The medium rule that targets D4RL v2's statistics: its checks by hand, its preferences, its advice when
+nothing is in band, its episode count, and shipping a medium beside a kept expert."""
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cocoa_jax import networks
+from cocoa_jax.behavior import policy_io, sac, select, target_select
+from cocoa_jax.behavior.returns import numpy_policy_episodes
+from cocoa_jax.behavior.target_select import NoCheckpointInBand, TargetRule, judge, pick_medium_by_target
+from cocoa_jax.data import normalized_score
+
+# hopper-medium-v2: 1422.1 raw = 44.32 normalised, mean length 457.4; hopper-medium-replay-v2: 402,000 rows
+HOPPER_TARGET = 44.32
+
+
+def _raw(norm: float) -> float:
+    """hopper raw return of a normalised score (REF_MIN −20.272305, REF_MAX 3234.3)."""
+    return -20.272305 + norm / 100 * (3234.3 + 20.272305)
+
+
+def _score(norm: float, length: float = 457.0, det_gap: float = 10.0) -> dict:
+    r = _raw(norm)
+    return {
+        "episodes": 120,
+        "return_mean": r,
+        "return_std": 300.0,
+        "normalized_mean": norm,
+        "normalized_std": 9.0,
+        "standard_error": 0.8,
+        "mean_episode_length": length,
+        "deterministic_return_mean": r + det_gap,
+        "deterministic_normalized": float(normalized_score("hopper", r + det_gap)),
+    }
+
+
+def test_judge_by_hand():
+    assert normalized_score("hopper", 1422.1) == pytest.approx(HOPPER_TARGET, abs=0.01)
+    ok = judge(_score(46.0, length=420.0), "hopper", env_steps=380_000)
+    assert ok["gap"] == pytest.approx(46.0 - HOPPER_TARGET, abs=0.01)
+    assert ok["return_ok"] and ok["length_ok"] and ok["replay_ok"] and ok["deterministic_ok"]
+    bad = judge(_score(47.5, length=360.0, det_gap=-5.0), "hopper", env_steps=300_000)
+    # 47.5 − 44.32 > 3; 360 / 457.4 − 1 = −21 %; 300k / 402k − 1 = −25 %; deterministic below sampled
+    assert not (bad["return_ok"] or bad["length_ok"] or bad["replay_ok"] or bad["deterministic_ok"])
+
+
+def _pick(scores: dict[int, dict], steps: list[int], candidates: int = 6):
+    screen = [{"checkpoint": i, "return_mean": scores[i]["return_mean"]} for i in range(len(steps))]
+    paths = [str(i) for i in range(len(steps))]
+    seen = []
+
+    def fake(env, path, rule, workers):
+        seen.append(int(path))
+        return scores[int(path)]
+
+    choice, table = pick_medium_by_target(
+        "hopper", screen, paths, steps, TargetRule(candidates=candidates), score_fn=fake
+    )
+    return choice, table, seen
+
+
+def test_preference_replay_size_then_deterministic_then_nearest():
+    scores = {0: _score(10.0), 1: _score(43.9), 2: _score(46.5), 3: _score(45.0, det_gap=-20.0), 4: _score(90.0)}
+    steps = [100_000, 200_000, 400_000, 410_000, 500_000]
+    choice, table, seen = _pick(scores, steps, candidates=4)
+    assert sorted(seen) == [0, 1, 2, 3]  # the 4 screened nearest the target; 90.0 is farther than 10.0
+    # 1 is nearest but its buffer (200k) is off D4RL's 402k; 3 has the size but a deterministic return
+    # below its sampled one; 2 has both
+    assert choice == 2
+    assert [r["checkpoint"] for r in table] == [0, 1, 2, 3]
+    scores[2] = _score(46.5, length=300.0)  # now out of band by its episode length
+    assert _pick(scores, steps)[0] == 3
+
+
+def test_no_checkpoint_in_band_says_what_to_do():
+    steps = [100_000, 200_000, 300_000, 400_000]
+    crossing = {0: _score(20.0), 1: _score(38.0), 2: _score(52.0), 3: _score(80.0)}
+    with pytest.raises(NoCheckpointInBand, match="checkpoint 1: 38.0.*smaller --checkpoint_every"):
+        _pick(crossing, steps)
+    above = {0: _score(50.0), 1: _score(60.0), 2: _score(48.0), 3: _score(80.0)}  # never crosses the band
+    with pytest.raises(NoCheckpointInBand, match="another seed"):
+        _pick(above, steps)
+    too_short = {0: _score(44.0, length=200.0), 1: _score(45.0, length=600.0), 2: _score(80.0), 3: _score(90.0)}
+    with pytest.raises(NoCheckpointInBand, match="length 200"):
+        _pick(too_short, steps)
+
+
+def _policy_file(tmp_path, seed: int = 0) -> str:
+    actor = networks.make_actor(networks.NetConfig(hidden_dims=(8, 8)), 3)
+    cfg = sac.SACConfig(env="hopper", hidden_dims=(8, 8))
+    sac.save_checkpoint(tmp_path, seed, 1000, actor.init(jax.random.key(seed), jnp.zeros((1, 11))), cfg)
+    return str(tmp_path / "checkpoints" / f"ckpt_{seed:04d}.npz")
+
+
+def test_score_policy_episodes_are_the_collection_episodes_and_stop_at_the_standard_error(tmp_path):
+    path = _policy_file(tmp_path)
+    policy = policy_io.NumpyPolicy(dict(np.load(path)))
+    rule = TargetRule(min_episodes=50, max_episodes=150, max_standard_error=1e3, deterministic_episodes=3)
+    s = target_select.score_policy("hopper", path, rule)
+    returns, lengths = numpy_policy_episodes("hopper", policy, 50, seed=rule.seed)  # one chunk of 50
+    assert s["episodes"] == 50
+    assert s["return_mean"] == pytest.approx(returns.mean()) and s["mean_episode_length"] == lengths.mean()
+    det, _ = numpy_policy_episodes("hopper", policy, 3, seed=rule.seed + 10_000, deterministic=True)
+    assert s["deterministic_return_mean"] == pytest.approx(det.mean())
+    assert s["standard_error"] == pytest.approx(s["normalized_std"] * math.sqrt(50 / 49) / math.sqrt(50), rel=1e-9)
+    capped = target_select.score_policy(
+        "hopper", path, TargetRule(min_episodes=50, max_episodes=100, max_standard_error=1e-6)
+    )
+    assert capped["episodes"] == 100  # the standard error is never that small: stopped at max_episodes
+
+
+def test_ship_medium_beside_a_kept_expert(tmp_path, monkeypatch):
+    cfg = sac.SACConfig(env="hopper", hidden_dims=(8, 8))
+    actor = networks.make_actor(networks.NetConfig(hidden_dims=(8, 8)), 3)
+    run, norms = tmp_path / "run", [2.0, 30.0, 44.0, 70.0]
+    run.mkdir()
+    with open(run / "train_log.jsonl", "w") as f:
+        for i in range(len(norms)):
+            sac.save_checkpoint(run, i, 100_000 * (i + 1), actor.init(jax.random.key(i), jnp.zeros((1, 11))), cfg)
+            f.write(json.dumps({"checkpoint": i, "buffer_histogram": [10_000] + [100_000] * i}) + "\n")
+    fake = [
+        {"checkpoint": i, "return_mean": _raw(n), "return_std": 1.0, "deterministic_mean": _raw(n)}
+        for i, n in enumerate(norms)
+    ]
+    monkeypatch.setattr(select, "evaluate_checkpoints", lambda *a, **k: fake)
+    monkeypatch.setattr(
+        target_select, "score_policy", lambda env, path, rule, workers: _score(44.0 if "0002" in path else 10.0)
+    )
+    root = tmp_path / "policies"
+    expert = policy_io.NumpyPolicy(dict(np.load(_policy_file(tmp_path / "expert_run", seed=9))))
+    policy_io.save_policy(expert, policy_io.PolicyCard(env="hopper", name="expert"), root)
+    before = (root / "hopper" / "expert.npz").read_bytes()
+    with pytest.raises(policy_io.PolicyNotShippedError):  # nothing to keep: refused before anything is deleted
+        select.select_and_ship(run, "hopper", policy_dir=tmp_path / "empty", keep_expert=True)
+    out = select.select_and_ship(run, "hopper", policy_dir=root, replay_sequence=2, keep_expert=True)
+    assert (root / "hopper" / "expert.npz").read_bytes() == before
+    assert out["medium"]["eval_episodes"] == 120 and "medium rule d4rl_target" in out["medium"]["notes"]
+    assert (
+        out["medium"]["checkpoint_index"] == 2
+        and out["replay"]["buffer_rows"] == 210_000
+        and len(json.loads((run / "medium_selection.json").read_text())) == 4
+    )
