@@ -172,6 +172,24 @@ def test_killed_sac_run_resumes_to_the_uninterrupted_result(tmp_path):
         sac.train(_tiny_cfg(eval_episodes=0, buffer_size=1024), tmp_path / "b", env=ToyEnv(10))
 
 
+def test_sac_run_extended_by_total_steps_equals_the_longer_run(tmp_path):
+    """A finished run resumed with a larger total_steps continues the same program: its checkpoints are
+    those of a run started with the larger total; a smaller total is refused."""
+    long = _tiny_cfg(eval_episodes=0)
+    short = _tiny_cfg(eval_episodes=0, total_steps=256 + 3 * 128)
+    sac.train(long, tmp_path / "a", env=ToyEnv(10))
+    sac.train(short, tmp_path / "b", env=ToyEnv(10))
+    last = sac.train(long, tmp_path / "b", env=ToyEnv(10))
+    assert last["checkpoint"] == 6 and [ln["checkpoint"] for ln in sac.read_log(tmp_path / "b")] == list(range(7))
+    for k in (3, 4, 6):
+        a = np.load(tmp_path / "a" / "checkpoints" / f"ckpt_{k:04d}.npz")
+        b = np.load(tmp_path / "b" / "checkpoints" / f"ckpt_{k:04d}.npz")
+        for name in a.files:
+            np.testing.assert_array_equal(a[name], b[name], err_msg=f"ckpt {k} {name}")
+    with pytest.raises(ValueError, match=r"config\.json.*total_steps"):
+        sac.train(short, tmp_path / "b", env=ToyEnv(10))
+
+
 def test_sac_state_saving_schedules(tmp_path):
     cfg = _tiny_cfg(eval_episodes=0)
     # stop_after saves at the call's last chunk, whatever the interval, so no finished chunk is redone.

@@ -385,6 +385,11 @@ def _start_or_resume(
     # Config first: other shapes (buffer_size, num_envs) would otherwise fail inside orbax's restore.
     previous = json.loads(config_path.read_text()) if config_path.exists() else {}
     diff = config_diff(previous, json.loads(config_text))
+    if diff == ["total_steps"] and cfg.total_steps >= previous["total_steps"]:
+        # a longer run of the same program (chunk keys fold in the chunk index, not the chunk count)
+        logging.info("SAC %s: extending the run from %d to %d steps", cfg.env, previous["total_steps"], cfg.total_steps)
+        atomic_write_text(config_path, config_text)
+        diff = []
     if diff:
         raise ValueError(
             f"{config_path}: the run in {out} was started with another SACConfig (differs in "
