@@ -258,3 +258,18 @@ def test_an_earlier_generator_version_stays_reachable(tmp_path):
     assert json.loads(b.metadata["recipe"])["generator_version"] == policy_io.GENERATOR_VERSION
     with pytest.raises(DatasetError, match="generator_version='cocoa_jax-datasets-0': expected one of"):
         get_dataset("hopper-medium-v2", 1500, tmp_path / "c", generator_version="cocoa_jax-datasets-0")
+
+
+def test_medium_expert_from_cached_parts_is_the_same_file(tmp_path, caplog):
+    """medium-expert collects exactly the medium and expert datasets, then stitches: with both cached it
+    stitches them instead, into the same bytes."""
+    pol = tmp_path / "pol"
+    _ship_fake(pol)
+    fresh, _ = get_dataset("hopper-medium-expert-v2", 1200, tmp_path / "a", progress=False, policy_dir=pol)
+    cache = tmp_path / "b"
+    for kind in ("medium", "expert"):
+        get_dataset(f"hopper-{kind}-v2", 1200, cache, progress=False, policy_dir=pol)
+    with caplog.at_level("INFO", logger="cocoa_jax.datagen.registry"):
+        stitched, _ = get_dataset("hopper-medium-expert-v2", 1200, cache, progress=False, policy_dir=pol)
+    assert "stitching the cached medium and expert files" in caplog.text
+    assert _sha(stitched) == _sha(fresh)

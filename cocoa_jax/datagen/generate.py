@@ -140,9 +140,12 @@ def build_arrays(
     progress: Callable[[int], object] | None = None,
     workers: int = 1,
     generator_version: str = GENERATOR_VERSION,
+    parts: tuple[dict[str, np.ndarray], dict[str, np.ndarray]] | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Collect the arrays of one dataset and its metadata (no file written). ``workers``: collection
-    processes (the arrays do not depend on it). ``policy_dir`` None: ``generator_version``'s policies."""
+    processes (the arrays do not depend on it). ``policy_dir`` None: ``generator_version``'s policies.
+    ``parts``: for medium-expert, the medium and expert arrays of this size and seed already collected
+    (the same collections as the medium and expert datasets), which are stitched instead of recollected."""
     env, kind = task.env.name, task.kind
     if policy_dir is None and kind != "random":
         policy_dir = policy_io.policy_dir_for(generator_version)
@@ -205,10 +208,11 @@ def build_arrays(
         )
     else:  # medium-expert: D4RL stitched its medium and expert files; we rebuild both the same way
         loaded = [policy_io.load_policy(env, k, policy_dir) for k in ("medium", "expert")]  # fail before collecting
-        parts = [
-            collect(cfg(k), [p], num_transitions=n, progress=progress, workers=workers)
-            for k, (p, _) in zip(("medium", "expert"), loaded)
-        ]
+        if parts is None:
+            parts = tuple(
+                collect(cfg(k), [p], num_transitions=n, progress=progress, workers=workers)
+                for k, (p, _) in zip(("medium", "expert"), loaded)
+            )
         cards = [json.loads(c.to_json()) for _, c in loaded]
         shas = [p.sha256() for p, _ in loaded]
         arrays = stitch(parts[0], parts[1], max_size=2 * n)
@@ -243,6 +247,7 @@ def generate(
     progress: bool | Callable[[int], object] = False,
     workers: int = 1,
     generator_version: str = GENERATOR_VERSION,
+    parts: tuple[dict[str, np.ndarray], dict[str, np.ndarray]] | None = None,
 ) -> pathlib.Path:
     """Generate ``task`` (e.g. ``"hopper-medium-v2"``) into ``path``. ``size``: rows (None: 1M; for
     medium-replay, the buffer's own size; medium-expert: each part, capped at 2x). ``workers``:
@@ -271,6 +276,7 @@ def generate(
             progress=callback,
             workers=workers,
             generator_version=generator_version,
+            parts=parts,
         )
     finally:
         if bar is not None:
