@@ -160,6 +160,7 @@ def select_and_ship(
         card = dataclasses.replace(
             base,
             name=name,
+            generator_version=policy_io.GENERATOR_VERSION,  # the version it ships in, not the run's
             eval_return_mean=e["return_mean"],
             eval_return_std=e["return_std"],
             eval_episodes=int(e.get("episodes", episodes)),
