@@ -25,7 +25,9 @@ import pathlib
 from absl import app, flags
 
 FLAGS = flags.FLAGS
-flags.DEFINE_string("task", None, "Task name such as hopper-medium-v2, or 'all' for the 15 D4RL v2 tasks.")
+flags.DEFINE_string(
+    "task", None, "Task name such as hopper-medium-v2, a comma-separated list, or 'all' for the 15 D4RL v2 tasks."
+)
 flags.DEFINE_string("dataset", None, "D4RL-layout HDF5 file to report on (default: the library's dataset).")
 flags.DEFINE_integer("size", None, "Transitions of the library's generated dataset (default: its full size).")
 flags.DEFINE_string("out", None, "Write the report as JSON here (optional).")
@@ -98,12 +100,12 @@ def report_task(task: str) -> dict:
 def _tasks() -> list[str]:
     from cocoa_jax.data.d4rl_targets import TARGETS, get_target
 
-    if FLAGS.task != "all":
-        get_target(FLAGS.task)  # an unknown task fails here, before any generation
-        return [FLAGS.task]
-    if FLAGS.dataset is not None:
-        raise app.UsageError("--dataset names one file: use it with a single --task, not --task=all")
-    return list(TARGETS)
+    tasks = list(TARGETS) if FLAGS.task == "all" else FLAGS.task.split(",")
+    for task in tasks:
+        get_target(task)  # an unknown task fails here, before any generation
+    if FLAGS.dataset is not None and len(tasks) > 1:
+        raise app.UsageError(f"--dataset names one file: use it with a single --task, not --task={FLAGS.task}")
+    return tasks
 
 
 def _report_or_skip(task: str) -> dict:

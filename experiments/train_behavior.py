@@ -59,6 +59,14 @@ flags.DEFINE_integer("medium_candidates", 6, "d4rl_target: checkpoints nearest t
 flags.DEFINE_integer("medium_min_episodes", 100, "d4rl_target: least sampled-action episodes per candidate")
 flags.DEFINE_float("medium_max_se", 1.0, "d4rl_target: more episodes until the standard error (points) is below")
 flags.DEFINE_bool("keep_expert", False, "ship only medium and its replay sequence; keep the shipped expert")
+flags.DEFINE_integer("medium_checkpoint", None, "ship this checkpoint as the medium (skips the medium rule)")
+flags.DEFINE_enum(
+    "replay_points",
+    "midpoints",
+    ["midpoints", "endpoints"],
+    "replay checkpoints shipped: the middle of equal ranges of [0, medium) (version 2), or evenly from 0 (version 1)",
+)
+flags.DEFINE_bool("reuse_evals", False, "use the run's cpu_eval.json from an earlier --ship instead of a new screen")
 flags.DEFINE_integer("replay_sequence", 8, "checkpoints shipped for medium-replay regeneration")
 flags.DEFINE_integer("expert_checkpoint", None, "ship this checkpoint as the expert (default: the final one)")
 flags.DEFINE_string("policy_dir", None, "where to ship (default cocoa_jax/behavior/policies)")
@@ -116,6 +124,9 @@ def main(_):
                 max_standard_error=FLAGS.medium_max_se,
             ),
             keep_expert=FLAGS.keep_expert,
+            replay_points=FLAGS.replay_points,
+            medium_checkpoint=FLAGS.medium_checkpoint,
+            reuse_evals=FLAGS.reuse_evals,
         )
         logging.info("shipped in %.1f s: %s", time.time() - t0, json.dumps(result, indent=1))
 

@@ -245,7 +245,7 @@ def test_pick_medium_and_replay_segments_by_hand():
     assert select.pick_medium(returns, 5) == 3  # |1100 - 1000| < |850 - 1000|
     assert select.pick_medium(np.array([0.0, 900.0, 1100.0, 3000.0]), 3) == 1  # tie: the earlier one
     # buffer at medium=4: 100 random rows, ckpts 0..3 produced 10, 20, 30, 40 rows
-    shipped, segs = select.replay_segments([100, 10, 20, 30, 40, 0, 0], medium=4, num_shipped=2)
+    shipped, segs = select.replay_segments([100, 10, 20, 30, 40, 0, 0], medium=4, num_shipped=2, points="endpoints")
     assert shipped == [0, 3]
     # ckpt 0 -> 0, 1 -> 0 (nearest), 2 -> 3, 3 -> 3
     assert segs == [
@@ -253,6 +253,14 @@ def test_pick_medium_and_replay_segments_by_hand():
         {"policy": "replay_00", "checkpoint": 0, "steps": 30},
         {"policy": "replay_01", "checkpoint": 3, "steps": 70},
     ]
+    # midpoints (version 2): the middle of [0, 2) and [2, 4), i.e. (0.5, 2.5) -> checkpoints 0 and 2 (round half
+    # to even); 1 -> 0 (tie: the earlier), 3 -> 2
+    shipped, segs = select.replay_segments([100, 10, 20, 30, 40, 0, 0], medium=4, num_shipped=2)
+    assert shipped == [0, 2] and [s["steps"] for s in segs] == [100, 30, 70]
+    # 47 producers in 8 ranges of 5.875: their middles, never the barely trained checkpoint 0
+    assert select.replay_segments([1] * 49, medium=47, num_shipped=8)[0] == [2, 8, 14, 20, 26, 32, 38, 44]
+    with pytest.raises(ValueError, match="points='middle'"):
+        select.replay_segments([1, 1], medium=1, num_shipped=1, points="middle")
 
 
 @pytest.mark.slow

@@ -140,8 +140,15 @@ def test_ship_medium_beside_a_kept_expert(tmp_path, monkeypatch):
     out = select.select_and_ship(run, "hopper", policy_dir=root, replay_sequence=2, keep_expert=True)
     assert (root / "hopper" / "expert.npz").read_bytes() == before
     assert out["medium"]["eval_episodes"] == 120 and "medium rule d4rl_target" in out["medium"]["notes"]
-    assert (
-        out["medium"]["checkpoint_index"] == 2
-        and out["replay"]["buffer_rows"] == 210_000
-        and len(json.loads((run / "medium_selection.json").read_text())) == 4
+    assert out["medium"]["checkpoint_index"] == 2 and out["replay"]["buffer_rows"] == 210_000
+    assert len(json.loads((run / "medium_selection.json").read_text())) == 4
+    # shipping that choice again, from the saved screen and full scores: nothing is scored anew
+    monkeypatch.setattr(select, "evaluate_checkpoints", lambda *a, **k: pytest.fail("screened again"))
+    monkeypatch.setattr(target_select, "score_policy", lambda *a, **k: pytest.fail("scored again"))
+    (run / "cpu_eval.json").write_text(json.dumps(fake))
+    again = select.select_and_ship(
+        run, "hopper", policy_dir=root, replay_sequence=2, keep_expert=True, medium_checkpoint=2, reuse_evals=True
     )
+    assert again["medium"] == out["medium"] and again["replay"] == out["replay"]
+    with pytest.raises(ValueError, match="medium_checkpoint=7: expected 0..3"):
+        select.select_and_ship(run, "hopper", policy_dir=root, medium_checkpoint=7, reuse_evals=True)

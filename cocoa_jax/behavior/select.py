@@ -69,15 +69,28 @@ def pick_medium(returns: np.ndarray, expert_index: int) -> int:
     return int(np.argmin(np.abs(returns[: expert_index + 1] - target)))  # argmin: earliest on ties
 
 
-def replay_segments(histogram: list[int], medium: int, num_shipped: int) -> tuple[list[int], list[dict]]:
+REPLAY_POINTS = ("midpoints", "endpoints")
+
+
+def replay_segments(
+    histogram: list[int], medium: int, num_shipped: int, points: str = "midpoints"
+) -> tuple[list[int], list[dict]]:
     """Shipped checkpoint indices and ``replay.json`` segments from the buffer histogram at ``medium``.
 
     ``histogram[0]`` = random warm-up rows, ``histogram[i + 1]`` = rows produced with checkpoint i.
+    ``points``: "midpoints" (version 2) ships the middle checkpoint of each of ``num_shipped`` equal
+    ranges of [0, medium); "endpoints" (version 1) spaces them evenly from 0 to medium - 1, so checkpoint
+    0, barely trained, stood in for the rows of the first range, which made the data too weak.
     """
+    if points not in REPLAY_POINTS:
+        raise ValueError(f"points={points!r}: expected one of {REPLAY_POINTS}")
     producers = [i for i in range(medium) if i + 1 < len(histogram) and histogram[i + 1] > 0]
-    shipped = (
-        sorted({int(round(x)) for x in np.linspace(0, max(medium - 1, 0), max(1, num_shipped))}) if producers else []
-    )
+    k, last = max(1, num_shipped), max(medium - 1, 0)
+    if points == "endpoints":
+        picks = np.linspace(0, last, k)
+    else:
+        picks = np.clip((np.arange(k) + 0.5) * medium / k - 0.5, 0, last)
+    shipped = sorted({int(round(x)) for x in picks}) if producers else []
     segments = [{"policy": "random", "steps": int(histogram[0])}] if histogram[0] else []
     counts = {s: 0 for s in shipped}
     for i in producers:
@@ -89,18 +102,25 @@ def replay_segments(histogram: list[int], medium: int, num_shipped: int) -> tupl
     return shipped, segments
 
 
-def _choose_medium(run_dir, env, evals, log, expert, medium_rule, target_rule, workers) -> tuple[int, list[dict]]:
-    """The medium checkpoint by ``medium_rule``; under d4rl_target, its full score replaces its screen in
-    ``evals`` (what the card records) and every candidate's goes to ``medium_selection.json``."""
-    if medium_rule == "third_of_expert":
+def _choose_medium(run_dir, env, evals, log, expert, medium_rule, target_rule, workers, fixed=None):
+    """``(medium, scored)``: the medium checkpoint by ``medium_rule`` (or ``fixed``, with the full scores a
+    previous selection left in ``medium_selection.json``); under d4rl_target, its full score replaces its
+    screen in ``evals`` (what the card records) and every candidate's goes to ``medium_selection.json``."""
+    selection = run_dir / "medium_selection.json"
+    if fixed is not None:
+        medium, scored = fixed, (json.loads(selection.read_text()) if selection.is_file() else [])
+    elif medium_rule == "third_of_expert":
         return pick_medium(np.array([e["return_mean"] for e in evals]), expert), []
-    paths = [str(run_dir / "checkpoints" / f"ckpt_{e['checkpoint']:04d}.npz") for e in evals[: expert + 1]]
-    rows = [int(sum(log[e["checkpoint"]]["buffer_histogram"])) for e in evals[: expert + 1]]
-    medium, scored = pick_medium_by_target(
-        env, evals[: expert + 1], paths, rows, target_rule or TargetRule(), workers or multiprocessing.cpu_count()
-    )
-    (run_dir / "medium_selection.json").write_text(json.dumps(scored, indent=1))
-    chosen = next(r for r in scored if r["checkpoint"] == medium)
+    else:
+        paths = [str(run_dir / "checkpoints" / f"ckpt_{e['checkpoint']:04d}.npz") for e in evals[: expert + 1]]
+        rows = [int(sum(log[e["checkpoint"]]["buffer_histogram"])) for e in evals[: expert + 1]]
+        medium, scored = pick_medium_by_target(
+            env, evals[: expert + 1], paths, rows, target_rule or TargetRule(), workers or multiprocessing.cpu_count()
+        )
+        selection.write_text(json.dumps(scored, indent=1))
+    chosen = next((r for r in scored if r["checkpoint"] == medium), None)
+    if chosen is None:
+        return medium, scored
     evals[medium] = {
         **evals[medium],
         **{k: chosen[k] for k in ("return_mean", "return_std", "episodes")},
@@ -122,23 +142,36 @@ def select_and_ship(
     medium_rule: str = "d4rl_target",
     target_rule: TargetRule | None = None,
     keep_expert: bool = False,
+    replay_points: str = "midpoints",
+    medium_checkpoint: int | None = None,
+    reuse_evals: bool = False,
 ) -> dict:
     """Evaluate, pick expert/medium/replay sequence and write them with cards into ``policy_dir``.
 
     ``expert_checkpoint``: ship this checkpoint as the expert instead of the final one (a run whose
-    last policies fall, e.g. walker2d past 1.9M steps; see DATASETS.md)."""
+    last policies fall, e.g. walker2d past 1.9M steps; see DATASETS.md). ``medium_checkpoint``: ship this
+    one as the medium, e.g. a selection made before, whose full scores ``medium_selection.json`` keeps.
+    ``reuse_evals``: the screen a previous call wrote to ``cpu_eval.json`` instead of a new one."""
     if medium_rule not in MEDIUM_RULES:
         raise ValueError(f"medium_rule={medium_rule!r}: expected one of {MEDIUM_RULES}")
     run_dir = pathlib.Path(run_dir)
     log = {line["checkpoint"]: line for line in read_log(run_dir)}
-    evals = evaluate_checkpoints(run_dir, env, episodes, workers=workers)
-    (run_dir / "cpu_eval.json").write_text(json.dumps(evals, indent=1))
+    saved = run_dir / "cpu_eval.json"
+    if reuse_evals and saved.is_file():
+        evals = json.loads(saved.read_text())
+    else:
+        evals = evaluate_checkpoints(run_dir, env, episodes, workers=workers)
+        saved.write_text(json.dumps(evals, indent=1))
     final = len(evals) - 1
     if expert_checkpoint is not None and not 0 <= expert_checkpoint <= final:
         raise ValueError(f"expert_checkpoint={expert_checkpoint}: {run_dir}/checkpoints holds 0..{final}")
     expert = final if expert_checkpoint is None else expert_checkpoint
-    medium, scored = _choose_medium(run_dir, env, evals, log, expert, medium_rule, target_rule, workers)
-    shipped, segments = replay_segments(log[medium]["buffer_histogram"], medium, replay_sequence)
+    if medium_checkpoint is not None and not 0 <= medium_checkpoint <= expert:
+        raise ValueError(f"medium_checkpoint={medium_checkpoint}: expected 0..{expert} (up to the expert)")
+    medium, scored = _choose_medium(
+        run_dir, env, evals, log, expert, medium_rule, target_rule, workers, medium_checkpoint
+    )
+    shipped, segments = replay_segments(log[medium]["buffer_histogram"], medium, replay_sequence, replay_points)
 
     root = pathlib.Path(policy_dir) if policy_dir is not None else policy_io.POLICY_DIR
     kept = json.loads(policy_io.load_policy(env, "expert", root)[1].to_json()) if keep_expert else None
