@@ -79,6 +79,7 @@ def report_task(task: str) -> dict:
 
     target = get_target(task)
     path, source = _dataset_path(task)
+    source = source.replace(str(path), path.name)  # the report travels; the machine's folders do not
     raw = load_task(task, path=path)
     stats = dataset_statistics(raw, env=target.env)
     rows = compare(stats, target)

@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import pathlib
 
 import numpy as np
 import pytest
@@ -169,3 +170,14 @@ def test_report_cli_on_a_file(tmp_path, capsys):
     with flagsaver.flagsaver(task="all", dataset=str(path), size=None, out=None):
         with pytest.raises(Exception, match="--task=all"):
             dataset_report.main([])
+
+
+def test_datasets_md_holds_the_committed_report():
+    """DATASETS.md's D4RL comparison is the table of the committed report JSON, unedited."""
+    from experiments import dataset_report
+
+    repo = pathlib.Path(__file__).resolve().parents[1]
+    report = repo / "benchmarks" / "2026-12-18" / "datasets" / "d4rl_match_v2.json"
+    flags.FLAGS.mark_as_parsed()
+    with flagsaver.flagsaver(render=str(report), doc=str(repo / "DATASETS.md"), check=True):
+        assert dataset_report.main([]) == 0
