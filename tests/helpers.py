@@ -1,4 +1,5 @@
-"""Helpers shared by several test files: a tiny hopper dataset, a run's metric rows, its final states."""
+"""Helpers shared by several test files: a tiny hopper dataset, a run's metric rows, its final states, a fake
+SAC run to select behaviour policies from."""
 
 import json
 
@@ -57,3 +58,22 @@ def final_states(cfg, workdir, act_dim=3, obs_dim=11):
 
     tree, meta = CheckpointStore(workdir / "checkpoints").restore_latest(shapes)
     return tree["states"], meta
+
+
+def fake_sac_run(run, returns, env_step, histogram):
+    """A hopper SAC run directory of tiny checkpoints (checkpoint i saved at ``env_step(i)`` env steps, its
+    log line holding ``histogram(i)``) and the screen ``select.evaluate_checkpoints`` would give for
+    ``returns``."""
+    from cocoa_jax import networks
+    from cocoa_jax.behavior import sac
+
+    cfg = sac.SACConfig(env="hopper", hidden_dims=(8, 8))
+    actor = networks.make_actor(networks.NetConfig(hidden_dims=(8, 8)), 3)
+    run.mkdir()
+    with open(run / "train_log.jsonl", "w") as f:
+        for i in range(len(returns)):
+            sac.save_checkpoint(run, i, env_step(i), actor.init(jax.random.key(i), jnp.zeros((1, 11))), cfg)
+            f.write(json.dumps({"checkpoint": i, "buffer_histogram": histogram(i)}) + "\n")
+    return [
+        {"checkpoint": i, "return_mean": r, "return_std": 1.0, "deterministic_mean": r} for i, r in enumerate(returns)
+    ]

@@ -12,6 +12,7 @@ from cocoa_jax import networks
 from cocoa_jax.behavior import policy_io, sac, select
 from cocoa_jax.data import ring_push, ring_sample
 from cocoa_jax.run_io import CheckpointStore
+from tests.helpers import fake_sac_run
 
 
 @struct.dataclass
@@ -274,18 +275,9 @@ def test_tiny_sac_on_mjx_halfcheetah(tmp_path):
 
 
 def test_select_and_ship_expert_is_final_or_the_chosen_stop(tmp_path, monkeypatch):
-    cfg = sac.SACConfig(env="hopper", hidden_dims=(8, 8))
-    actor = networks.make_actor(networks.NetConfig(hidden_dims=(8, 8)), 3)
     run = tmp_path / "run"
     returns = [10.0, 400.0, 900.0, 3000.0, 1200.0]  # the last policy falls, as walker2d's did
-    run.mkdir()
-    with open(run / "train_log.jsonl", "w") as f:
-        for i in range(len(returns)):
-            sac.save_checkpoint(run, i, 1000 * (i + 1), actor.init(jax.random.key(i), jnp.zeros((1, 11))), cfg)
-            f.write(json.dumps({"checkpoint": i, "buffer_histogram": [100] + [50] * i}) + "\n")
-    fake = [
-        {"checkpoint": i, "return_mean": r, "return_std": 1.0, "deterministic_mean": r} for i, r in enumerate(returns)
-    ]
+    fake = fake_sac_run(run, returns, lambda i: 1000 * (i + 1), lambda i: [100] + [50] * i)
     monkeypatch.setattr(select, "evaluate_checkpoints", lambda *a, **k: fake)
 
     third = dict(medium_rule="third_of_expert")

@@ -14,6 +14,7 @@ from cocoa_jax.behavior import policy_io, sac, select, target_select
 from cocoa_jax.behavior.returns import numpy_policy_episodes
 from cocoa_jax.behavior.target_select import NoCheckpointInBand, TargetRule, judge, pick_medium_by_target
 from cocoa_jax.data import normalized_score
+from tests.helpers import fake_sac_run
 
 # hopper-medium-v2: 1422.1 raw = 44.32 normalised, mean length 457.4; hopper-medium-replay-v2: 402,000 rows
 HOPPER_TARGET = 44.32
@@ -115,18 +116,8 @@ def test_score_policy_episodes_are_the_collection_episodes_and_stop_at_the_stand
 
 
 def test_ship_medium_beside_a_kept_expert(tmp_path, monkeypatch):
-    cfg = sac.SACConfig(env="hopper", hidden_dims=(8, 8))
-    actor = networks.make_actor(networks.NetConfig(hidden_dims=(8, 8)), 3)
     run, norms = tmp_path / "run", [2.0, 30.0, 44.0, 70.0]
-    run.mkdir()
-    with open(run / "train_log.jsonl", "w") as f:
-        for i in range(len(norms)):
-            sac.save_checkpoint(run, i, 100_000 * (i + 1), actor.init(jax.random.key(i), jnp.zeros((1, 11))), cfg)
-            f.write(json.dumps({"checkpoint": i, "buffer_histogram": [10_000] + [100_000] * i}) + "\n")
-    fake = [
-        {"checkpoint": i, "return_mean": _raw(n), "return_std": 1.0, "deterministic_mean": _raw(n)}
-        for i, n in enumerate(norms)
-    ]
+    fake = fake_sac_run(run, [_raw(n) for n in norms], lambda i: 100_000 * (i + 1), lambda i: [10_000] + [100_000] * i)
     monkeypatch.setattr(select, "evaluate_checkpoints", lambda *a, **k: fake)
     monkeypatch.setattr(
         target_select, "score_policy", lambda env, path, rule, workers: _score(44.0 if "0002" in path else 10.0)
