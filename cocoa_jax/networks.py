@@ -48,6 +48,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from cocoa_jax.fused_bilinear import fused_bilinear_head
+
 Array = jax.Array
 
 LN_EPS = 1e-5  # torch nn.LayerNorm default; flax's default is 1e-6
@@ -97,10 +99,7 @@ class Linear(nn.Module):
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
-        fan_in = x.shape[-1]
-        k_init, b_init = _inits(self.init_scheme, fan_in)
-        kernel = self.param("kernel", k_init, (fan_in, self.features))
-        bias = self.param("bias", b_init, (self.features,))
+        kernel, bias = _linear_params(self, x.shape[-1], self.features, self.init_scheme)
         if self.dtype is None:
             return x @ kernel + bias
         # bf16 operands, float32 accumulation and bias, then back to the compute dtype.
@@ -108,9 +107,43 @@ class Linear(nn.Module):
         return (y + bias).astype(self.dtype)
 
 
+def _linear_params(mdl: nn.Module, fan_in: int, features: int, init_scheme: str) -> tuple[Array, Array]:
+    k_init, b_init = _inits(init_scheme, fan_in)
+    return mdl.param("kernel", k_init, (fan_in, features)), mdl.param("bias", b_init, (features,))
+
+
+class LinearParams(nn.Module):
+    """A ``Linear``'s parameters (same names, shapes and init), returned unapplied for a fused head."""
+
+    features: int
+    init_scheme: str = "torch"
+
+    @nn.compact
+    def __call__(self, fan_in: int) -> tuple[Array, Array]:
+        return _linear_params(self, fan_in, self.features, self.init_scheme)
+
+
+class LayerNormParams(nn.Module):
+    """``nn.LayerNorm``'s parameters (scale ones, bias zeros, float32), returned unapplied for a fused head."""
+
+    @nn.compact
+    def __call__(self, features: int) -> tuple[Array, Array]:
+        scale = self.param("scale", nn.initializers.ones, (features,), jnp.float32)
+        return scale, self.param("bias", nn.initializers.zeros, (features,), jnp.float32)
+
+
 # --------------------------------------------------------------------------------------------------
 # MLP and the bilinear block
 # --------------------------------------------------------------------------------------------------
+
+
+def _hidden_layers(x: Array, hidden_dims: Sequence[int], layernorm: bool, init_scheme: str, dtype: Any) -> Array:
+    """Linear -> ReLU [-> LayerNorm] per hidden layer, as submodules of the calling module."""
+    for h in hidden_dims:
+        x = nn.relu(Linear(h, init_scheme, dtype)(x))
+        if layernorm:
+            x = nn.LayerNorm(epsilon=LN_EPS, dtype=dtype)(x)
+    return x
 
 
 class MLP(nn.Module):
@@ -128,15 +161,33 @@ class MLP(nn.Module):
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
-        for h in self.hidden_dims:
-            x = nn.relu(Linear(h, self.init_scheme, self.dtype)(x))
-            if self.layernorm:
-                x = nn.LayerNorm(epsilon=LN_EPS, dtype=self.dtype)(x)
+        x = _hidden_layers(x, self.hidden_dims, self.layernorm, self.init_scheme, self.dtype)
         if self.output_dim is not None:
             x = Linear(self.output_dim, self.init_scheme, self.dtype)(x)
             if self.layernorm:
                 x = nn.LayerNorm(epsilon=LN_EPS, dtype=self.dtype)(x)
         return x
+
+
+class MLPHeadParams(nn.Module):
+    """An ``MLP`` with ``output_dim`` and ``layernorm`` whose output Linear and LayerNorm are not applied.
+
+    Returns (last hidden activation, kernel, bias, LN scale, LN bias) under the names ``MLP`` gives them, so
+    the parameter tree is the MLP's and a fused head can apply the last layer itself.
+    """
+
+    hidden_dims: Sequence[int]
+    output_dim: int
+    init_scheme: str = "torch"
+    dtype: Any = None
+
+    @nn.compact
+    def __call__(self, x: Array) -> tuple[Array, Array, Array, Array, Array]:
+        x = _hidden_layers(x, self.hidden_dims, True, self.init_scheme, self.dtype)
+        n = len(self.hidden_dims)
+        kernel, bias = LinearParams(self.output_dim, self.init_scheme, name=f"Linear_{n}")(x.shape[-1])
+        scale, beta = LayerNormParams(name=f"LayerNorm_{n}")(self.output_dim)
+        return x, kernel, bias, scale, beta
 
 
 class BilinearBlock(nn.Module):
@@ -151,6 +202,11 @@ class BilinearBlock(nn.Module):
     batched matmul and one LayerNorm instead of two each, which cuts the kernels this block launches (the
     per-update kernel count bounds IQL+COCOA, BENCHMARKS.md). Storing the parameters stacked, rather than
     stacking two trees in every call, keeps the stack and its gradient's split out of the update.
+
+    ``fused_head``: the last f/g Linear, its LayerNorm and the product run as one custom-VJP function
+    (:func:`cocoa_jax.fused_bilinear.fused_bilinear_head`: LN statistics from the K-wide input, y recomputed
+    in the backward), with the same parameter tree. Needs ``layernorm`` and a float32 (or float64) compute
+    dtype; ValueError otherwise.
     """
 
     tr_hidden_dims: Sequence[int]
@@ -158,6 +214,7 @@ class BilinearBlock(nn.Module):
     layernorm: bool = True
     init_scheme: str = "torch"
     dtype: Any = None
+    fused_head: bool = False
 
     @nn.compact
     def __call__(self, u: Array, v: Array) -> Array:
@@ -165,14 +222,28 @@ class BilinearBlock(nn.Module):
             raise ValueError(f"BilinearBlock needs f and g inputs of one shape, got {u.shape} and {v.shape}")
         t = self.tr_hidden_dims[-1]
         d = self.embedding_dim
+        if self.fused_head:
+            return self._fused(jnp.stack([u, v]), t * d)
         fg = nn.vmap(MLP, variable_axes={"params": 0}, split_rngs={"params": True}, in_axes=0, out_axes=0, axis_size=2)(
             self.tr_hidden_dims, t * d, self.layernorm, self.init_scheme, self.dtype, name="fg"
         )(jnp.stack([u, v]))
         f = fg[0].reshape(*u.shape[:-1], t, d)
         g = fg[1].reshape(*v.shape[:-1], t, d)
         # Multiply-and-reduce, accumulated in float32 (a d-wide contraction is no matmul worth the name;
-        # this is one fused elementwise pass over f and g, also for bf16 inputs).
-        return jnp.sum(f.astype(jnp.float32) * g.astype(jnp.float32), axis=-1)
+        # this is one fused elementwise pass over f and g, also for bf16 inputs; float64 stays float64).
+        acc = jnp.promote_types(f.dtype, jnp.float32)
+        return jnp.sum(f.astype(acc) * g.astype(acc), axis=-1)
+
+    def _fused(self, uv: Array, n: int) -> Array:
+        if not self.layernorm:
+            raise ValueError("NetConfig.fused_head=True needs tr_layernorm=True (it fuses the LayerNorm)")
+        if self.dtype is not None and jnp.dtype(self.dtype) not in (jnp.float32, jnp.float64):
+            raise ValueError(f"NetConfig.fused_head=True supports compute_dtype='float32' only, got {self.dtype}")
+        heads = nn.vmap(
+            MLPHeadParams, variable_axes={"params": 0}, split_rngs={"params": True}, in_axes=0, out_axes=0, axis_size=2
+        )(self.tr_hidden_dims, n, self.init_scheme, self.dtype, name="fg")
+        h, kernel, bias, scale, beta = heads(uv)
+        return fused_bilinear_head(h, kernel, bias, scale, beta, self.embedding_dim, LN_EPS)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -195,6 +266,8 @@ class NetConfig:
     # 'bfloat16' (mixed precision: float32 parameters, optimiser and heads; bf16 activations and
     # matmuls with float32 accumulation; halves the memory traffic of CQL+COCOA's 8192-wide layers).
     compute_dtype: str = "float32"
+    # cocoa only: fuse the last f/g layer, its LayerNorm and the product (fused_bilinear.py); float32, tr_layernorm
+    fused_head: bool = False
 
     def __post_init__(self):
         if self.init not in INITS:
@@ -205,6 +278,11 @@ class NetConfig:
             raise ValueError(
                 "NetConfig with cocoa=True needs non-empty tr_hidden_dims and embedding_dim >= 1, got "
                 f"tr_hidden_dims={self.tr_hidden_dims}, embedding_dim={self.embedding_dim}"
+            )
+        if self.fused_head and (self.compute_dtype != "float32" or not self.tr_layernorm):
+            raise ValueError(
+                "NetConfig.fused_head=True needs compute_dtype='float32' and tr_layernorm=True, got "
+                f"compute_dtype={self.compute_dtype!r}, tr_layernorm={self.tr_layernorm}"
             )
 
 
@@ -293,7 +371,7 @@ class Trunk(nn.Module):
         if anchor.shape[-1] != obs.shape[-1]:
             raise ValueError(f"anchor feature size {anchor.shape[-1]} != obs feature size {obs.shape[-1]}")
         delta = obs - anchor
-        z = BilinearBlock(c.tr_hidden_dims, c.embedding_dim, c.tr_layernorm, c.init, dt, name="bilinear")(
+        z = BilinearBlock(c.tr_hidden_dims, c.embedding_dim, c.tr_layernorm, c.init, dt, c.fused_head, name="bilinear")(
             _cat(delta, action), _cat(jnp.broadcast_to(anchor, delta.shape), action)
         )
         return MLP(c.hidden_dims, None, c.layernorm, c.init, dt, name="mlp")(z).astype(jnp.float32)

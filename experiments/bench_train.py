@@ -23,6 +23,7 @@ GPU:        PYTHONPATH=/tmp/site:. python -m experiments.bench_train --out=/tmp/
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 
@@ -71,6 +72,12 @@ flags.DEFINE_enum(
     "float32",
     ["float32", "bfloat16"],
     "network trunk compute dtype (NetConfig.compute_dtype; bfloat16 = mixed precision)",
+)
+flags.DEFINE_bool(
+    "fused_head",
+    False,
+    "+COCOA: the bilinear block's last f/g layer, LayerNorm and product as one custom-VJP function "
+    "(NetConfig.fused_head; float32 only)",
 )
 flags.DEFINE_integer("unroll", 1, "lax.scan unroll factor of the update loop (fewer loop iterations per update)")
 flags.DEFINE_integer("repeats", 3, "timed runs per config (best is reported)")
@@ -215,6 +222,8 @@ def bench_one(name: str, variant: str, num_seeds: int) -> dict:
     cocoa = variant == "cocoa"
     precomputed = cocoa and FLAGS.anchor_mode == "precomputed"
     config = _config(name, cocoa, FLAGS.tiny, FLAGS.horizon, FLAGS.compute_dtype)
+    if FLAGS.fused_head and cocoa:
+        config = dataclasses.replace(config, net=dataclasses.replace(config.net_config(), fused_head=True))
     root = jax.random.PRNGKey(0)
     seed_keys = jax.random.split(root, num_seeds)
     data = _dataset(jax.random.fold_in(root, 1), FLAGS.dataset_size, obs_dim, act_dim)
@@ -281,6 +290,7 @@ def bench_one(name: str, variant: str, num_seeds: int) -> dict:
         "updates": FLAGS.updates,
         "precision": FLAGS.precision,
         "compute_dtype": FLAGS.compute_dtype,
+        "fused_head": FLAGS.fused_head and cocoa,
         "unroll": FLAGS.unroll,
         "anchor_mode": FLAGS.anchor_mode if cocoa else None,
         "horizon": FLAGS.horizon if cocoa else None,
@@ -407,6 +417,7 @@ def _write(rows, dev) -> bool:
                 "anchor_mode",
                 "precision",
                 "compute_dtype",
+                "fused_head",
                 "unroll",
                 "repeats",
                 "tiny",

@@ -15,6 +15,7 @@ LAYERS = (
     ("prng", "run_io", "sharding", "chunks", "optim"),  # utilities
     ("data",),
     ("envs",),
+    ("fused_bilinear",),
     ("networks",),
     ("dynamics",),
     ("cocoa",),

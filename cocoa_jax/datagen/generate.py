@@ -129,6 +129,14 @@ def recipe(
     )
 
 
+def _replay_policies(env: str, segments: list[dict], policy_dir) -> tuple[list, list[str]]:
+    """Each medium-replay segment's policy (None: uniform random) and sha256."""
+    loaded = [
+        None if s["policy"] == "random" else policy_io.load_policy(env, s["policy"], policy_dir)[0] for s in segments
+    ]
+    return loaded, ["random" if p is None else p.sha256() for p in loaded]
+
+
 def build_arrays(
     task: Task,
     size: int | None = None,
@@ -187,17 +195,8 @@ def build_arrays(
         shas = [policy.sha256()]
     elif kind == "medium-replay":
         manifest = load_replay_manifest(env, policy_dir)
-        segments = manifest["segments"]
-        policies, shas = [], []
-        for s in segments:
-            if s["policy"] == "random":
-                policies.append(None)
-                shas.append("random")
-            else:
-                p, _ = policy_io.load_policy(env, s["policy"], policy_dir)
-                policies.append(p)
-                shas.append(p.sha256())
-        budgets = replay_budgets(segments, int(manifest["iteration_steps"]), size)
+        policies, shas = _replay_policies(env, manifest["segments"], policy_dir)
+        budgets = replay_budgets(manifest["segments"], int(manifest["iteration_steps"]), size)
         arrays = collect(cfg(kind), policies, budgets=budgets, progress=progress, workers=workers)
         _, medium_card = policy_io.load_policy(env, "medium", policy_dir)
         meta.update(

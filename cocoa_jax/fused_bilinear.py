@@ -1,0 +1,122 @@
+"""Fused head of the bilinear block: last f/g Linear, LayerNorm over its N = T·d outputs, segment product.
+
+Per net (f, g) and row: y = h W + b (h K-wide, W K×N), ŷ = γ∘(y − μ)ρ + β with ρ = (var + ε)^-½, and
+z_t = Σ_{k<d} f̂_{t·d+k} ĝ_{t·d+k}. The LayerNorm statistics come from the K-wide input through the identity
+
+    μ = h·w̄ + b̄,   var = hᵀGh + 2hᵀc + s,
+
+with w̄ = W1/N, b̄ = mean(b), W_c = W − w̄1ᵀ, b_c = b − b̄, G = W_cW_cᵀ/N, c = W_cb_c/N, s = |b_c|²/N. Centring W
+first keeps the variance free of the E[y²] − μ² cancellation. The custom VJP keeps only per-row quantities
+(h, μ, ρ) and the parameters as residuals and recomputes y in the backward, so no [rows, N] tensor is stored
+between the passes. The backward is the closed form of LayerNorm's VJP composed with the segment product:
+dŷ_f = dz_N∘ĝ, dx̂ = γ∘dŷ, dy = ρ(dx̂ − mean(dx̂) − x̂·mean(dx̂∘x̂)), then dh = dy Wᵀ, dW = hᵀdy, db = Σ_r dy.
+
+Arrays are stacked over the two nets (axis 0: 0 = f, 1 = g), as the block stores its parameters.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+
+SUPPORTED_DTYPES = (jnp.dtype(jnp.float32), jnp.dtype(jnp.float64))
+
+
+def head_dtype(*arrays: Array) -> jnp.dtype:
+    """The common compute dtype of the head's operands; float32 or float64 only."""
+    dt = jnp.dtype(jnp.result_type(*arrays))
+    if dt not in SUPPORTED_DTYPES:
+        raise ValueError(
+            f"NetConfig.fused_head=True supports float32 (and float64) only, got operands of dtype {dt}; "
+            "use fused_head=False with compute_dtype='bfloat16'"
+        )
+    return dt
+
+
+def ln_stats(h: Array, kernel: Array, bias: Array, eps: float) -> tuple[Array, Array]:
+    """(μ, ρ) of LayerNorm over y = h W + b, from h [2, R, K], W [2, K, N], b [2, N]; each [2, R]."""
+    n = kernel.shape[-1]
+    w_bar = kernel.mean(-1)  # [2, K]
+    b_bar = bias.mean(-1)  # [2]
+    w_c = kernel - w_bar[..., None]
+    b_c = bias - b_bar[..., None]
+    gram = jnp.einsum("skn,sjn->skj", w_c, w_c) / n
+    c = jnp.einsum("skn,sn->sk", w_c, b_c) / n
+    s = jnp.sum(b_c * b_c, axis=-1) / n
+    mu = jnp.einsum("srk,sk->sr", h, w_bar) + b_bar[:, None]
+    quad = jnp.sum(jnp.einsum("srk,skj->srj", h, gram) * h, axis=-1)
+    var = quad + 2.0 * jnp.einsum("srk,sk->sr", h, c) + s[:, None]
+    # The form is PSD ([h, 1] against [W_c; b_c]); the clamp only guards against rounding below zero.
+    rho = jax.lax.rsqrt(jnp.maximum(var, 0.0) + eps)
+    return mu, rho
+
+
+def _normalised(h, kernel, bias, mu, rho):
+    """x̂ = (h W + b − μ)ρ, [2, R, N]: the one N-wide quantity both passes form (never a residual)."""
+    y = jnp.matmul(h, kernel) + bias[:, None, :]
+    return (y - mu[..., None]) * rho[..., None]
+
+
+def _segment_sum(x: Array, d: int) -> Array:
+    """[R, T·d] -> [R, T]: sum over each run of d columns (index t·d + k)."""
+    return x.reshape(*x.shape[:-1], x.shape[-1] // d, d).sum(-1)
+
+
+def _fwd(h, kernel, bias, scale, beta, d, eps):
+    mu, rho = ln_stats(h, kernel, bias, eps)
+    xhat = _normalised(h, kernel, bias, mu, rho)
+    fg = scale[:, None, :] * xhat + beta[:, None, :]
+    z = _segment_sum(fg[0] * fg[1], d)
+    return z, (h, kernel, bias, scale, beta, mu, rho)
+
+
+def _bwd(d, eps, res, dz):
+    del eps  # only through ρ, which is saved
+    h, kernel, bias, scale, beta, mu, rho = res
+    xhat = _normalised(h, kernel, bias, mu, rho)
+    fg = scale[:, None, :] * xhat + beta[:, None, :]
+    dz_n = jnp.repeat(dz, d, axis=-1)  # each z_t's cotangent over its d columns
+    d_fg = dz_n[None] * fg[::-1]  # d f̂ = dz_N∘ĝ, d ĝ = dz_N∘f̂
+    d_scale = jnp.sum(d_fg * xhat, axis=1)
+    d_beta = jnp.sum(d_fg, axis=1)
+    d_xhat = scale[:, None, :] * d_fg
+    a1 = d_xhat.mean(-1, keepdims=True)
+    a2 = (d_xhat * xhat).mean(-1, keepdims=True)
+    dy = rho[..., None] * (d_xhat - a1 - xhat * a2)
+    dh = jnp.matmul(dy, jnp.swapaxes(kernel, -1, -2))
+    d_kernel = jnp.matmul(jnp.swapaxes(h, -1, -2), dy)
+    d_bias = jnp.sum(dy, axis=1)
+    grads = (dh, d_kernel, d_bias, d_scale, d_beta)
+    return tuple(g.astype(p.dtype) for g, p in zip(grads, (h, kernel, bias, scale, beta), strict=True))
+
+
+def _head_primal(h, kernel, bias, scale, beta, d, eps) -> Array:
+    return _fwd(h, kernel, bias, scale, beta, d, eps)[0]
+
+
+_head = jax.custom_vjp(_head_primal, nondiff_argnums=(5, 6))
+_head.defvjp(_fwd, _bwd)
+
+
+def fused_bilinear_head(h: Array, kernel: Array, bias: Array, scale: Array, beta: Array, d: int, eps: float) -> Array:
+    """z [*batch, T] from stacked last hidden activations h [2, *batch, K] and the stacked parameters of the
+    last Linear (kernel [2, K, N], bias [2, N]) and its LayerNorm (scale, beta [2, N]); N = T·d.
+
+    Equals the unfused Linear -> LayerNorm(ε) -> Σ_k f̂_{t,k} ĝ_{t,k}; computed in the operands' common dtype
+    (float32 or float64; ValueError otherwise).
+    """
+    n = kernel.shape[-1]
+    if h.shape[0] != 2 or kernel.shape[0] != 2 or n % d:
+        raise ValueError(
+            f"fused_bilinear_head needs stacked f/g operands and N % d == 0, got h {h.shape}, "
+            f"kernel {kernel.shape}, d={d}"
+        )
+    dt = head_dtype(h, kernel, bias, scale, beta)
+    batch = h.shape[1:-1]
+    rows = h.reshape(2, math.prod(batch), h.shape[-1]).astype(dt)
+    z = _head(rows, kernel.astype(dt), bias.astype(dt), scale.astype(dt), beta.astype(dt), d, float(eps))
+    return z.reshape(*batch, n // d)
