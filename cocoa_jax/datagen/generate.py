@@ -208,9 +208,10 @@ def build_arrays(
     else:  # medium-expert: D4RL stitched its medium and expert files; we rebuild both the same way
         loaded = [policy_io.load_policy(env, k, policy_dir) for k in ("medium", "expert")]  # fail before collecting
         if parts is None:
-            parts = tuple(
-                collect(cfg(k), [p], num_transitions=n, progress=progress, workers=workers)
-                for k, (p, _) in zip(("medium", "expert"), loaded)
+            (medium, _), (expert, _) = loaded
+            parts = (
+                collect(cfg("medium"), [medium], num_transitions=n, progress=progress, workers=workers),
+                collect(cfg("expert"), [expert], num_transitions=n, progress=progress, workers=workers),
             )
         cards = [json.loads(c.to_json()) for _, c in loaded]
         shas = [p.sha256() for p, _ in loaded]
