@@ -81,8 +81,9 @@ def test_preference_replay_size_then_deterministic_then_nearest():
 def test_no_checkpoint_in_band_says_what_to_do():
     steps = [100_000, 200_000, 300_000, 400_000]
     crossing = {0: _score(20.0), 1: _score(38.0), 2: _score(52.0), 3: _score(80.0)}
-    with pytest.raises(NoCheckpointInBand, match="checkpoint 1: 38.0.*smaller --checkpoint_every"):
+    with pytest.raises(NoCheckpointInBand, match="checkpoint 1: 38.0.*smaller --checkpoint_every") as err:
         _pick(crossing, steps)
+    assert [r["checkpoint"] for r in err.value.table] == [0, 1, 2, 3]  # the scores are not lost
     above = {0: _score(50.0), 1: _score(60.0), 2: _score(48.0), 3: _score(80.0)}  # never crosses the band
     with pytest.raises(NoCheckpointInBand, match="another seed"):
         _pick(above, steps)

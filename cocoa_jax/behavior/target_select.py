@@ -47,7 +47,11 @@ class TargetRule:
 
 
 class NoCheckpointInBand(RuntimeError):
-    """No scored checkpoint meets the medium target."""
+    """No scored checkpoint meets the medium target; ``table`` holds every candidate's scores."""
+
+    def __init__(self, message: str, table: list[dict]):
+        super().__init__(message)
+        self.table = table
 
 
 def _episodes(args) -> tuple[np.ndarray, np.ndarray]:
@@ -128,7 +132,7 @@ def pick_medium_by_target(
         table.append({"checkpoint": i, "env_steps": env_steps[i], **s, **judge(s, env, env_steps[i])})
     in_band = [r for r in table if r["return_ok"] and r["length_ok"]]
     if not in_band:
-        raise NoCheckpointInBand(_advice(env, table, target))
+        raise NoCheckpointInBand(_advice(env, table, target), table)
     best = min(in_band, key=lambda r: (not r["replay_ok"], not r["deterministic_ok"], abs(r["gap"])))
     return best["checkpoint"], table
 
