@@ -144,3 +144,35 @@ def test_ship_medium_beside_a_kept_expert(tmp_path, monkeypatch):
     assert again["medium"] == out["medium"] and again["replay"] == out["replay"]
     with pytest.raises(ValueError, match="medium_checkpoint=7: expected 0..3"):
         select.select_and_ship(run, "hopper", policy_dir=root, medium_checkpoint=7, reuse_evals=True)
+
+
+def test_buffer_prediction_from_the_training_log():
+    """The buffer at checkpoint i: the training episodes ended up to i and their mean return, by hand."""
+    log = [
+        {"checkpoint": 0, "train_episodes": 100, "train_return": 10.0},
+        {"checkpoint": 1, "train_episodes": 0, "train_return": float("nan")},  # no episode ended in chunk 1
+        {"checkpoint": 2, "train_episodes": 50, "train_return": 400.0},
+    ]
+    b = target_select.buffer_prediction(log, 2)
+    assert b == {"buffer_episodes": 150, "buffer_return_mean": pytest.approx((100 * 10.0 + 50 * 400.0) / 150)}
+    assert target_select.buffer_prediction(log, 0)["buffer_episodes"] == 100
+    # hopper-medium-replay-v2: 2,041 episodes, 14.98 points
+    near = target_select.judge_buffer({"buffer_episodes": 2100, "buffer_return_mean": _raw(16.0)}, "hopper")
+    many = target_select.judge_buffer({"buffer_episodes": 2853, "buffer_return_mean": _raw(16.0)}, "hopper")
+    weak = target_select.judge_buffer({"buffer_episodes": 2100, "buffer_return_mean": _raw(9.0)}, "hopper")
+    assert near["buffer_ok"] and not many["buffer_ok"] and not weak["buffer_ok"]
+    assert near["buffer_normalized"] == pytest.approx(16.0)
+
+
+def test_buffer_preview_ranks_after_the_replay_size():
+    scores = {0: _score(43.0), 1: _score(45.0)}
+    steps = [400_000, 400_000]  # both buffers of D4RL's size
+    good = {"buffer_episodes": 2000, "buffer_return_mean": _raw(15.0)}
+    bad = {"buffer_episodes": 5000, "buffer_return_mean": _raw(5.0)}
+    screen = [{"checkpoint": i, "return_mean": scores[i]["return_mean"]} for i in range(2)]
+    fake = lambda env, path, rule, workers: scores[int(path)]  # noqa: E731
+    pick = lambda buffers: pick_medium_by_target(  # noqa: E731
+        "hopper", screen, ["0", "1"], steps, TargetRule(), score_fn=fake, buffers=buffers
+    )[0]
+    assert pick([bad, good]) == 1 and pick([good, bad]) == 0  # without it: the nearer, checkpoint 1
+    assert pick(None) == 1

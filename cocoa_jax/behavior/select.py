@@ -29,7 +29,7 @@ import numpy as np
 from cocoa_jax.behavior import policy_io
 from cocoa_jax.behavior.returns import numpy_policy_returns
 from cocoa_jax.behavior.sac import read_log
-from cocoa_jax.behavior.target_select import NoCheckpointInBand, TargetRule, pick_medium_by_target
+from cocoa_jax.behavior.target_select import NoCheckpointInBand, TargetRule, buffer_prediction, pick_medium_by_target
 from cocoa_jax.data.tasks import normalized_score
 
 MEDIUM_RULES = ("d4rl_target", "third_of_expert")
@@ -114,6 +114,8 @@ def _choose_medium(run_dir, env, evals, log, expert, medium_rule, target_rule, w
     else:
         paths = [str(run_dir / "checkpoints" / f"ckpt_{e['checkpoint']:04d}.npz") for e in evals[: expert + 1]]
         rows = [int(sum(log[e["checkpoint"]]["buffer_histogram"])) for e in evals[: expert + 1]]
+        lines = [log[k] for k in sorted(log)]
+        buffers = [buffer_prediction(lines, e["checkpoint"]) for e in evals[: expert + 1]]
         try:
             medium, scored = pick_medium_by_target(
                 env,
@@ -122,6 +124,7 @@ def _choose_medium(run_dir, env, evals, log, expert, medium_rule, target_rule, w
                 rows,
                 target_rule or TargetRule(),
                 workers or multiprocessing.cpu_count(),
+                buffers=buffers,
             )
         except NoCheckpointInBand as e:
             selection.write_text(json.dumps(e.table, indent=1))  # the scores that took the time are kept

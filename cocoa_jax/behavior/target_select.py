@@ -11,8 +11,9 @@ finer rule was published. This rule targets the files themselves, from :mod:`coc
    with the mean action;
 3. a candidate is *in band* when its mean is within the task's tolerance (±3 points) and its mean
    episode length within 20 % of D4RL's. Among those, the choice prefers a replay buffer (its env steps)
-   within 20 % of D4RL's medium-replay size, then a deterministic return at least the sampled one
-   (D4RL's signature: a deterministic BC beats its medium data), then the mean nearest the target.
+   within 20 % of D4RL's medium-replay size, then one whose training log previews D4RL's medium-replay
+   episode count and return (:func:`buffer_prediction`), then a deterministic return at least the sampled
+   one (D4RL's signature: a deterministic BC beats its medium data), then the mean nearest the target.
 
 No candidate in band raises :class:`NoCheckpointInBand`, which says whether denser checkpoints (the
 curve crosses the band between two saved ones) or another run is needed.
@@ -112,6 +113,26 @@ def judge(score: dict, env: str, env_steps: int) -> dict:
     }
 
 
+def buffer_prediction(log: list[dict], index: int) -> dict:
+    """What the run's buffer held at checkpoint ``index``, from its training log: the training episodes
+    that ended up to then and their mean return (MJX, sampled actions; the medium-replay data's preview)."""
+    lines = log[: index + 1]
+    episodes = sum(int(ln.get("train_episodes", 0)) for ln in lines)
+    total = sum(ln["train_episodes"] * ln["train_return"] for ln in lines if ln.get("train_episodes"))
+    return {"buffer_episodes": episodes, "buffer_return_mean": total / episodes if episodes else math.nan}
+
+
+def judge_buffer(buffer: dict, env: str) -> dict:
+    """The medium-replay checks the training log can preview: D4RL's episode count (±20 %) and return."""
+    replay = get_target(f"{env}-medium-replay-v2")
+    norm = float(normalized_score(env, buffer["buffer_return_mean"]))
+    return {
+        "buffer_normalized": norm,
+        "buffer_ok": abs(buffer["buffer_episodes"] / replay.complete_episodes - 1) <= RELATIVE_TOLERANCE
+        and abs(norm - replay.normalized_mean) <= replay.return_tolerance,
+    }
+
+
 def pick_medium_by_target(
     env: str,
     screen: list[dict],
@@ -120,20 +141,28 @@ def pick_medium_by_target(
     rule: TargetRule,
     workers: int = 1,
     score_fn=None,
+    buffers: list[dict] | None = None,
 ) -> tuple[int, list[dict]]:
     """``(chosen checkpoint index, table of every scored candidate)`` among ``screen``'s checkpoints
-    (``score_fn(env, path, rule, workers)``: :func:`score_policy`'s dict)."""
+    (``score_fn(env, path, rule, workers)``: :func:`score_policy`'s dict; ``buffers``: each checkpoint's
+    :func:`buffer_prediction`, whose checks rank after the replay size)."""
     target = get_target(f"{env}-medium-v2").normalized_mean
     screened = np.array([normalized_score(env, e["return_mean"]) for e in screen])
     order = np.argsort(np.abs(screened - target), kind="stable")[: rule.candidates]
     table = []
     for i in sorted(int(j) for j in order):
         s = (score_fn or score_policy)(env, paths[i], rule, workers)
-        table.append({"checkpoint": i, "env_steps": env_steps[i], **s, **judge(s, env, env_steps[i])})
+        row = {"checkpoint": i, "env_steps": env_steps[i], **s, **judge(s, env, env_steps[i])}
+        if buffers is not None:
+            row |= {**buffers[i], **judge_buffer(buffers[i], env)}
+        table.append(row)
     in_band = [r for r in table if r["return_ok"] and r["length_ok"]]
     if not in_band:
         raise NoCheckpointInBand(_advice(env, table, target), table)
-    best = min(in_band, key=lambda r: (not r["replay_ok"], not r["deterministic_ok"], abs(r["gap"])))
+    best = min(
+        in_band,
+        key=lambda r: (not r["replay_ok"], not r.get("buffer_ok", True), not r["deterministic_ok"], abs(r["gap"])),
+    )
     return best["checkpoint"], table
 
 
