@@ -12,8 +12,8 @@ D4RL wiki as quoted in ``Farama-Foundation/D4RL`` issue #119).
 * ``keep_expert``: ship only medium and its replay sequence (a run trained for its medium, e.g. at a lower
   UTD so that its buffer reaches D4RL's medium-replay size), leaving the shipped expert in place.
 * medium-replay: the run's replay buffer at the medium checkpoint held ``buffer_histogram`` rows per
-  producing checkpoint. The buffer itself is too large to ship, so ``replay_sequence`` checkpoints,
-  evenly spaced over [0, medium), are shipped, each producer's rows are assigned to the nearest
+  producing checkpoint. The buffer itself is too large to ship, so ``replay_sequence`` checkpoints over
+  [0, medium) are shipped (:func:`replay_segments`), each producer's rows are assigned to the nearest
   shipped checkpoint, and ``replay.json`` records the resulting segments (random warm-up first).
 """
 
@@ -102,6 +102,11 @@ def replay_segments(
     return shipped, segments
 
 
+def _checkpoint(run_dir: pathlib.Path, index: int) -> pathlib.Path:
+    """A run's saved actor ``index``, without its suffix (``.npz`` weights, ``.json`` card)."""
+    return run_dir / "checkpoints" / f"ckpt_{index:04d}"
+
+
 def _choose_medium(run_dir, env, evals, log, expert, medium_rule, target_rule, workers, fixed=None):
     """``(medium, scored)``: the medium checkpoint by ``medium_rule`` (or ``fixed``, with the full scores a
     previous selection left in ``medium_selection.json``); under d4rl_target, its full score replaces its
@@ -112,7 +117,7 @@ def _choose_medium(run_dir, env, evals, log, expert, medium_rule, target_rule, w
     elif medium_rule == "third_of_expert":
         return pick_medium(np.array([e["return_mean"] for e in evals]), expert), []
     else:
-        paths = [str(run_dir / "checkpoints" / f"ckpt_{e['checkpoint']:04d}.npz") for e in evals[: expert + 1]]
+        paths = [f"{_checkpoint(run_dir, e['checkpoint'])}.npz" for e in evals[: expert + 1]]
         rows = [int(sum(log[e["checkpoint"]]["buffer_histogram"])) for e in evals[: expert + 1]]
         lines = [log[k] for k in sorted(log)]
         buffers = [buffer_prediction(lines, e["checkpoint"]) for e in evals[: expert + 1]]
@@ -198,7 +203,7 @@ def select_and_ship(
     )
 
     def ship(index: int, name: str) -> dict:
-        src = run_dir / "checkpoints" / f"ckpt_{index:04d}"
+        src = _checkpoint(run_dir, index)
         policy = policy_io.NumpyPolicy(dict(np.load(f"{src}.npz")))
         base = policy_io.PolicyCard.from_json(pathlib.Path(f"{src}.json").read_text())
         e = evals[index]

@@ -29,7 +29,7 @@ import numpy as np
 
 from cocoa_jax.behavior import policy_io
 from cocoa_jax.behavior.returns import numpy_policy_episodes
-from cocoa_jax.data.d4rl_targets import RELATIVE_TOLERANCE, get_target
+from cocoa_jax.data.d4rl_targets import RELATIVE_TOLERANCE, get_target, within_absolute, within_relative
 from cocoa_jax.data.tasks import normalized_score
 
 CHUNK = 50  # episodes per evaluation job (one process steps them together)
@@ -103,12 +103,12 @@ def _episodes_needed(returns: np.ndarray, env: str, rule: TargetRule) -> int:
 def judge(score: dict, env: str, env_steps: int) -> dict:
     """The target checks of one scored checkpoint (``env_steps``: its replay buffer's size)."""
     medium, replay = get_target(f"{env}-medium-v2"), get_target(f"{env}-medium-replay-v2")
-    gap = score["normalized_mean"] - medium.normalized_mean
+    # the dataset report's own checks (data.d4rl_targets), so a chosen checkpoint is judged as its data will be
     return {
-        "gap": gap,
-        "return_ok": abs(gap) <= medium.return_tolerance,
-        "length_ok": abs(score["mean_episode_length"] / medium.mean_episode_length - 1) <= RELATIVE_TOLERANCE,
-        "replay_ok": abs(env_steps / replay.transitions - 1) <= RELATIVE_TOLERANCE,
+        "gap": score["normalized_mean"] - medium.normalized_mean,
+        "return_ok": within_absolute(score["normalized_mean"], medium.normalized_mean, medium.return_tolerance),
+        "length_ok": within_relative(score["mean_episode_length"], medium.mean_episode_length, RELATIVE_TOLERANCE),
+        "replay_ok": within_relative(env_steps, replay.transitions, RELATIVE_TOLERANCE),
         "deterministic_ok": score["deterministic_return_mean"] >= score["return_mean"],
     }
 
@@ -128,8 +128,8 @@ def judge_buffer(buffer: dict, env: str) -> dict:
     norm = float(normalized_score(env, buffer["buffer_return_mean"]))
     return {
         "buffer_normalized": norm,
-        "buffer_ok": abs(buffer["buffer_episodes"] / replay.complete_episodes - 1) <= RELATIVE_TOLERANCE
-        and abs(norm - replay.normalized_mean) <= replay.return_tolerance,
+        "buffer_ok": within_relative(buffer["buffer_episodes"], replay.complete_episodes, RELATIVE_TOLERANCE)
+        and within_absolute(norm, replay.normalized_mean, replay.return_tolerance),
     }
 
 
