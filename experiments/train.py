@@ -58,6 +58,14 @@ flags.DEFINE_bool(
     False,
     "standardise observations by the dataset's mean and std (CORL's BC and TD3+BC; model-free, alone)",
 )
+flags.DEFINE_enum(
+    "model_buffer_checkpoint",
+    "rows",
+    ["rows", "replay"],
+    "MOPO / MOBILE: checkpoints hold the model buffer's rows, or the record of its last rollouts, run "
+    "again on resume (megabytes instead of gigabytes: to move a run between machines)",
+)
+flags.DEFINE_integer("replay_rollouts", None, "--model_buffer_checkpoint=replay: rollouts kept (default: automatic)")
 flags.DEFINE_string(
     "cocoa_models_from",
     None,
@@ -193,6 +201,8 @@ def build_config():
         cocoa_pipeline=CocoaPipelineConfig(dynamics_max_epochs=FLAGS.dynamics_max_epochs),
         cocoa_models_from=FLAGS.cocoa_models_from,
         normalize_states=FLAGS.normalize_states,
+        model_buffer_checkpoint=FLAGS.model_buffer_checkpoint,
+        replay_rollouts=FLAGS.replay_rollouts,
     )
 
 

@@ -66,7 +66,9 @@ flags.DEFINE_enum(
     ["midpoints", "endpoints"],
     "replay checkpoints shipped: the middle of equal ranges of [0, medium) (version 2), or evenly from 0 (version 1)",
 )
-flags.DEFINE_bool("reuse_evals", False, "use the run's cpu_eval.json from an earlier --ship instead of a new screen")
+flags.DEFINE_bool(
+    "reuse_evals", False, "keep the run's cpu_eval.json from an earlier --ship; screen only checkpoints it lacks"
+)
 flags.DEFINE_integer("replay_sequence", 8, "checkpoints shipped for medium-replay regeneration")
 flags.DEFINE_integer("expert_checkpoint", None, "ship this checkpoint as the expert (default: the final one)")
 flags.DEFINE_string("policy_dir", None, "where to ship (default cocoa_jax/behavior/policies)")

@@ -69,7 +69,7 @@ def fake_sac_run(run, returns, env_step, histogram):
 
     cfg = sac.SACConfig(env="hopper", hidden_dims=(8, 8))
     actor = networks.make_actor(networks.NetConfig(hidden_dims=(8, 8)), 3)
-    run.mkdir()
+    run.mkdir(exist_ok=True)
     with open(run / "train_log.jsonl", "w") as f:
         for i in range(len(returns)):
             sac.save_checkpoint(run, i, env_step(i), actor.init(jax.random.key(i), jnp.zeros((1, 11))), cfg)

@@ -277,6 +277,11 @@ def test_a_resumed_mopo_run_equals_a_straight_one(tmp_path):
     assert (
         log_rows(tmp_path / "reused") == rows and reused["last_k_score_per_seed"] == straight["last_k_score_per_seed"]
     )
+    # the model buffer checkpointed as the record of its rollouts: the resumed run runs them again
+    replay = dataclasses.replace(cfg, cocoa_models_from=str(tmp_path / "straight"), model_buffer_checkpoint="replay")
+    assert train(replay, tmp_path / "replay", progress=False, stop_after=2)["epoch"] == 2
+    again = train(replay, tmp_path / "replay", progress=False)
+    assert log_rows(tmp_path / "replay") == rows and again["last_k_score_per_seed"] == straight["last_k_score_per_seed"]
 
 
 @pytest.mark.parametrize("name", ["mopo", "mobile"])

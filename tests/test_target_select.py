@@ -135,13 +135,16 @@ def test_ship_medium_beside_a_kept_expert(tmp_path, monkeypatch):
     assert out["medium"]["checkpoint_index"] == 2 and out["replay"]["buffer_rows"] == 210_000
     assert len(json.loads((run / "medium_selection.json").read_text())) == 4
     # shipping that choice again, from the saved screen and full scores: nothing is scored anew
-    monkeypatch.setattr(select, "evaluate_checkpoints", lambda *a, **k: pytest.fail("screened again"))
+    screened = []
+    monkeypatch.setattr(
+        select, "evaluate_checkpoints", lambda *a, skip, **k: screened.extend(set(range(4)) - skip) or []
+    )
     monkeypatch.setattr(target_select, "score_policy", lambda *a, **k: pytest.fail("scored again"))
     (run / "cpu_eval.json").write_text(json.dumps(fake))
     again = select.select_and_ship(
         run, "hopper", policy_dir=root, replay_sequence=2, keep_expert=True, medium_checkpoint=2, reuse_evals=True
     )
-    assert again["medium"] == out["medium"] and again["replay"] == out["replay"]
+    assert again["medium"] == out["medium"] and again["replay"] == out["replay"] and not screened
     with pytest.raises(ValueError, match="medium_checkpoint=7: expected 0..3"):
         select.select_and_ship(run, "hopper", policy_dir=root, medium_checkpoint=7, reuse_evals=True)
 
@@ -176,3 +179,47 @@ def test_buffer_preview_ranks_after_the_replay_size():
     )[0]
     assert pick([bad, good]) == 1 and pick([good, bad]) == 0  # without it: the nearer, checkpoint 1
     assert pick(None) == 1
+
+
+def test_an_extended_run_screens_and_scores_only_what_is_new(tmp_path, monkeypatch):
+    """After more checkpoints (a run resumed with a larger --total_steps), a second selection screens the
+    new checkpoints only and keeps the full scores of candidates whose policy file is unchanged."""
+    run, norms = tmp_path / "run", [2.0, 30.0, 38.0, 70.0]
+    fake = fake_sac_run(run, [_raw(n) for n in norms], lambda i: 100_000 * (i + 1), lambda i: [10_000] + [100_000] * i)
+    screened, scored = [], []
+
+    def screen(*a, skip=frozenset(), **k):
+        new = [e for e in fake if e["checkpoint"] not in skip]
+        screened.append([e["checkpoint"] for e in new])
+        return new
+
+    def score(env, path, rule, workers):
+        i = int(path.split("ckpt_")[1][:4])
+        scored.append(i)
+        return _score(45.0 if i == 4 else norms[i] if i < 4 else 80.0)
+
+    monkeypatch.setattr(select, "evaluate_checkpoints", screen)
+    monkeypatch.setattr(target_select, "score_policy", score)
+    root, rule = tmp_path / "policies", TargetRule(candidates=3)
+    with pytest.raises(NoCheckpointInBand, match="smaller --checkpoint_every"):
+        select.select_and_ship(run, "hopper", policy_dir=root, target_rule=rule)
+    assert screened == [[0, 1, 2, 3]] and sorted(scored) == [1, 2, 3]
+    # the run goes on: checkpoint 4 lands in band; checkpoint 3's file changed (another run in the directory)
+    fake = fake_sac_run(
+        run, [_raw(n) for n in norms + [45.0]], lambda i: 100_000 * (i + 1), lambda i: [10_000] + [100_000] * i
+    )
+    json.dump(fake[:4], (run / "cpu_eval.json").open("w"))
+    stem = run / "checkpoints" / "ckpt_0003.npz"
+    np.savez(stem, **{k: v + 1.0 for k, v in np.load(stem).items()})
+    screened.clear(), scored.clear()
+    out = select.select_and_ship(run, "hopper", policy_dir=root, target_rule=TargetRule(candidates=4), reuse_evals=True)
+    assert screened == [[4]] and sorted(scored) == [3, 4]  # 1 and 2 kept their scores
+    assert out["medium"]["checkpoint_index"] == 4
+    rows = json.loads((run / "medium_selection.json").read_text())
+    assert [r["checkpoint"] for r in rows] == [1, 2, 3, 4] and rows[0]["scoring"]["min_episodes"] == 100
+    # other scoring settings score again
+    scored.clear()
+    select.select_and_ship(
+        run, "hopper", policy_dir=root, target_rule=TargetRule(candidates=4, min_episodes=200), reuse_evals=True
+    )
+    assert sorted(scored) == [1, 2, 3, 4]

@@ -48,7 +48,14 @@ def _make_collect(config, obs_dim, act_dim, anchor_fn):
         rows = data.Batch(obs, a, jnp.full((ROWS,), 100.0), obs + 0.1 * a.sum(-1, keepdims=True), jnp.zeros(ROWS))
         return rows, jax.random.bernoulli(k_keep, 0.75, (ROWS,))
 
-    return algos.ModelRollouts(every=EVERY, capacity=CAPACITY, real_ratio=REAL_RATIO, rollout=rollout)
+    return algos.ModelRollouts(
+        every=EVERY,
+        capacity=CAPACITY,
+        real_ratio=REAL_RATIO,
+        rollout=rollout,
+        policy=lambda state: state.actor.params,
+        with_policy=lambda state, params: state.replace(actor=state.actor.replace(params=params)),
+    )
 
 
 TOY = types.SimpleNamespace(
@@ -156,6 +163,64 @@ def test_rollout_buffer_resumes_identically_and_mixes_batches(hopper_file, tmp_p
         np.testing.assert_allclose(row["metrics"]["rollout_reward_mean"], [100.0] * 2, rtol=1e-6)
         assert all(0 < k <= ROWS for k in row["metrics"]["rollout_rows"])
     assert log_rows(tmp_path / "straight")[-1]["metrics"]["model_rows"] == [CAPACITY] * 2
+
+
+def _meta_only(store):
+    import orbax.checkpoint as ocp
+
+    step = store.latest_step()
+    return store._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+
+
+@pytest.mark.parametrize("stop", [1, 3])
+def test_a_model_buffer_checkpointed_as_its_rollouts_resumes_identically(hopper_file, tmp_path, stop):
+    """model_buffer_checkpoint="replay": the checkpoint holds the record of the last rollouts, not the
+    rows; the resumed run rebuilds the ring by running them again and ends bitwise where the straight run
+    (rows in its checkpoints) does. Epoch 1 (2 rollouts, ~12 rows of 20): rebuilt from the start; epoch 3
+    (6 rollouts): from the newest rollouts that rewrite every slot, the ring having wrapped."""
+    straight = train(_cfg(hopper_file), tmp_path / "straight", progress=False)
+    cfg = _cfg(hopper_file, model_buffer_checkpoint="replay")
+    train(cfg, tmp_path / "replay", progress=False, stop_after=stop)
+    meta = _meta_only(CheckpointStore(tmp_path / "replay" / "checkpoints"))
+    assert meta["epoch"] == stop and meta["model_buffer"]["format"] == "replay"
+    saved = (tmp_path / "replay" / "checkpoints" / "steps" / str(stop) / "tree" / "_METADATA").read_text()
+    assert "rollouts" in saved and "buffer" not in saved  # the record, not the rows
+    resumed = train(cfg, tmp_path / "replay", progress=False)
+    assert log_rows(tmp_path / "replay") == log_rows(tmp_path / "straight")
+    assert resumed["last_k_score_per_seed"] == straight["last_k_score_per_seed"]
+    assert "inexact_resumes" not in resumed
+
+
+def test_replay_starts_by_hand():
+    """The first rollout to run again: the newest from which the kept rows fill the ring (20 rows), or the
+    oldest when the ring was empty before it; None when neither holds."""
+    from cocoa_jax.train import model_buffer
+
+    def record(counts, k=3):
+        rec = model_buffer.init_record({"w": jnp.zeros(2)}, jax.random.key(0), k)
+        ring = data.ring_init({"x": jnp.zeros(())}, CAPACITY)
+        for c in counts:
+            rec = model_buffer.record_rollout(rec, {"w": jnp.ones(2)}, jax.random.key(c), ring, jnp.int32(c))
+            ring = data.ring_push(ring, {"x": jnp.ones(c)})
+        return jax.tree.map(lambda x: x[None], rec)  # one seed
+
+    starts = lambda counts, k=3: model_buffer.replay_starts(record(counts, k), CAPACITY)  # noqa: E731
+    assert starts([3, 4]).tolist() == [0]  # 7 rows since the start
+    assert starts([8, 6, 7, 5, 9]).tolist() == [0]  # the logged 7 + 5 + 9 = 21 rewrite every slot
+    assert starts([8, 6, 7, 5, 9], k=5).tolist() == [2]  # 7 + 5 + 9: the newest start that covers
+    assert starts([8, 6, 7, 5, 9, 4]) is None  # logged 5 + 9 + 4 = 18 < 20, and the ring was not empty
+
+
+def test_a_record_too_short_for_the_ring_checkpoints_the_rows(hopper_file, tmp_path):
+    """With room for 2 rollouts (~12 rows) the record cannot rebuild a wrapped ring of 20: those
+    checkpoints hold the rows, and the run still resumes to the straight run's numbers."""
+    straight = train(_cfg(hopper_file), tmp_path / "straight", progress=False)
+    cfg = _cfg(hopper_file, model_buffer_checkpoint="replay", replay_rollouts=2)
+    train(cfg, tmp_path / "short", progress=False, stop_after=3)
+    assert _meta_only(CheckpointStore(tmp_path / "short" / "checkpoints"))["model_buffer"]["format"] == "rows"
+    resumed = train(cfg, tmp_path / "short", progress=False)
+    assert log_rows(tmp_path / "short") == log_rows(tmp_path / "straight")
+    assert resumed["last_k_score_per_seed"] == straight["last_k_score_per_seed"]
 
 
 @contextlib.contextmanager

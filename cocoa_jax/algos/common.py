@@ -200,12 +200,19 @@ class ModelRollouts:
     Every ``every`` updates, ``rollout(state, data, key) -> (rows, valid)`` makes ``[R]`` rows (a
     ``Batch``, or an ``AnchoredBatch`` whose anchors were computed at rollout time) and a ``[R]`` mask of
     the rows to keep; they go into a ring of ``capacity`` rows per seed. Each batch then holds
-    :func:`real_rows` dataset rows first and the rest from that ring."""
+    :func:`real_rows` dataset rows first and the rest from that ring.
+
+    ``policy(state)`` and ``with_policy(state, policy)``: the part of the state a rollout reads that
+    changes during training (the actor's params; the frozen models do not), taken out and put back. With
+    them the trainer can checkpoint the ring as the record of its rollouts (``train.model_buffer``);
+    without them, as its rows."""
 
     every: int
     capacity: int
     real_ratio: float
     rollout: Callable
+    policy: Callable | None = None
+    with_policy: Callable | None = None
 
 
 @dataclasses.dataclass(frozen=True)

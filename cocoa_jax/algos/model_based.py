@@ -265,7 +265,12 @@ def make_rollouts(
         return batch, valid.reshape(h * n)
 
     return ModelRollouts(
-        every=config.rollout_every, capacity=n * h * config.retain_epochs, real_ratio=config.real_ratio, rollout=rollout
+        every=config.rollout_every,
+        capacity=n * h * config.retain_epochs,
+        real_ratio=config.real_ratio,
+        rollout=rollout,
+        policy=lambda state: state.actor.params,
+        with_policy=lambda state, params: state.replace(actor=state.actor.replace(params=params)),
     )
 
 

@@ -44,12 +44,21 @@ def _eval_one(args):
 
 
 def evaluate_checkpoints(
-    run_dir: str | pathlib.Path, env: str, episodes: int = 10, seed: int = 1000, workers: int | None = None
+    run_dir: str | pathlib.Path,
+    env: str,
+    episodes: int = 10,
+    seed: int = 1000,
+    workers: int | None = None,
+    skip: frozenset[int] = frozenset(),
 ) -> list[dict]:
-    """C MuJoCo returns of every ``checkpoints/ckpt_XXXX.npz`` of a run, in parallel processes."""
-    paths = sorted((pathlib.Path(run_dir) / "checkpoints").glob("ckpt_*.npz"))
-    if not paths:
+    """C MuJoCo returns of every ``checkpoints/ckpt_XXXX.npz`` of a run (but those in ``skip``), in
+    parallel processes."""
+    found = sorted((pathlib.Path(run_dir) / "checkpoints").glob("ckpt_*.npz"))
+    if not found:
         raise FileNotFoundError(f"{run_dir}/checkpoints: no ckpt_*.npz (did experiments.train_behavior run?)")
+    paths = [p for p in found if int(p.stem.split("_")[1]) not in skip]
+    if not paths:
+        return []
     jobs = [(env, str(p), episodes, seed) for p in paths]
     workers = workers or min(len(jobs), multiprocessing.cpu_count())
     if workers > 1:
@@ -112,8 +121,9 @@ def _choose_medium(run_dir, env, evals, log, expert, medium_rule, target_rule, w
     previous selection left in ``medium_selection.json``); under d4rl_target, its full score replaces its
     screen in ``evals`` (what the card records) and every candidate's goes to ``medium_selection.json``."""
     selection = run_dir / "medium_selection.json"
+    before = json.loads(selection.read_text()) if selection.is_file() else []
     if fixed is not None:
-        medium, scored = fixed, (json.loads(selection.read_text()) if selection.is_file() else [])
+        medium, scored = fixed, before
     elif medium_rule == "third_of_expert":
         return pick_medium(np.array([e["return_mean"] for e in evals]), expert), []
     else:
@@ -130,11 +140,12 @@ def _choose_medium(run_dir, env, evals, log, expert, medium_rule, target_rule, w
                 target_rule or TargetRule(),
                 workers or multiprocessing.cpu_count(),
                 buffers=buffers,
+                known=before,
             )
         except NoCheckpointInBand as e:
-            selection.write_text(json.dumps(e.table, indent=1))  # the scores that took the time are kept
+            _keep_scores(selection, before, e.table)  # the scores that took the time are kept
             raise
-        selection.write_text(json.dumps(scored, indent=1))
+        _keep_scores(selection, before, scored)
     chosen = next((r for r in scored if r["checkpoint"] == medium), None)
     if chosen is None:
         return medium, scored
@@ -144,6 +155,14 @@ def _choose_medium(run_dir, env, evals, log, expert, medium_rule, target_rule, w
         "deterministic_mean": chosen["deterministic_return_mean"],
     }
     return medium, scored
+
+
+def _keep_scores(path: pathlib.Path, before: list[dict], table: list[dict]) -> None:
+    """``medium_selection.json``: this call's table, then earlier rows of checkpoints it did not score (a
+    later call with more candidates or a longer run reuses them)."""
+    new = {r["checkpoint"] for r in table}
+    rows = sorted(table + [r for r in before if r["checkpoint"] not in new], key=lambda r: r["checkpoint"])
+    path.write_text(json.dumps(rows, indent=1))
 
 
 def select_and_ship(
@@ -168,17 +187,19 @@ def select_and_ship(
     ``expert_checkpoint``: ship this checkpoint as the expert instead of the final one (a run whose
     last policies fall, e.g. walker2d past 1.9M steps; see DATASETS.md). ``medium_checkpoint``: ship this
     one as the medium, e.g. a selection made before, whose full scores ``medium_selection.json`` keeps.
-    ``reuse_evals``: the screen a previous call wrote to ``cpu_eval.json`` instead of a new one."""
+    ``reuse_evals``: keep the screen a previous call wrote to ``cpu_eval.json`` and screen only the
+    checkpoints it lacks (a run extended since)."""
     if medium_rule not in MEDIUM_RULES:
         raise ValueError(f"medium_rule={medium_rule!r}: expected one of {MEDIUM_RULES}")
     run_dir = pathlib.Path(run_dir)
     log = {line["checkpoint"]: line for line in read_log(run_dir)}
     saved = run_dir / "cpu_eval.json"
-    if reuse_evals and saved.is_file():
-        evals = json.loads(saved.read_text())
-    else:
-        evals = evaluate_checkpoints(run_dir, env, episodes, workers=workers)
-        saved.write_text(json.dumps(evals, indent=1))
+    evals = json.loads(saved.read_text()) if reuse_evals and saved.is_file() else []
+    evals += evaluate_checkpoints(
+        run_dir, env, episodes, workers=workers, skip=frozenset(e["checkpoint"] for e in evals)
+    )
+    evals.sort(key=lambda e: e["checkpoint"])
+    saved.write_text(json.dumps(evals, indent=1))
     final = len(evals) - 1
     if expert_checkpoint is not None and not 0 <= expert_checkpoint <= final:
         raise ValueError(f"expert_checkpoint={expert_checkpoint}: {run_dir}/checkpoints holds 0..{final}")

@@ -16,14 +16,18 @@ finer rule was published. This rule targets the files themselves, from :mod:`coc
    one (D4RL's signature: a deterministic BC beats its medium data), then the mean nearest the target.
 
 No candidate in band raises :class:`NoCheckpointInBand`, which says whether denser checkpoints (the
-curve crosses the band between two saved ones) or another run is needed.
+curve crosses the band between two saved ones) or another run is needed. A candidate scored before (the
+same policy file, by its sha256, under the same scoring settings) keeps its score: scoring is
+deterministic, and it is what takes the time when a run is extended or more candidates are asked for.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import multiprocessing
+import pathlib
 
 import numpy as np
 
@@ -53,6 +57,15 @@ class NoCheckpointInBand(RuntimeError):
     def __init__(self, message: str, table: list[dict]):
         super().__init__(message)
         self.table = table
+
+
+def scoring_settings(rule: TargetRule) -> dict:
+    """The fields that determine a candidate's score (not how many candidates are scored)."""
+    return {k: v for k, v in dataclasses.asdict(rule).items() if k != "candidates"}
+
+
+def file_sha256(path: str) -> str:
+    return hashlib.sha256(pathlib.Path(path).read_bytes()).hexdigest()
 
 
 def _episodes(args) -> tuple[np.ndarray, np.ndarray]:
@@ -93,6 +106,19 @@ def score_policy(env: str, path: str, rule: TargetRule, workers: int = 1) -> dic
         "deterministic_return_mean": float(det.mean()),
         "deterministic_normalized": float(normalized_score(env, det.mean())),
     }
+
+
+SCORE_KEYS = (
+    "episodes",
+    "return_mean",
+    "return_std",
+    "normalized_mean",
+    "normalized_std",
+    "standard_error",
+    "mean_episode_length",
+    "deterministic_return_mean",
+    "deterministic_normalized",
+)
 
 
 def _episodes_needed(returns: np.ndarray, env: str, rule: TargetRule) -> int:
@@ -142,20 +168,28 @@ def pick_medium_by_target(
     workers: int = 1,
     score_fn=None,
     buffers: list[dict] | None = None,
+    known: list[dict] | None = None,
 ) -> tuple[int, list[dict]]:
     """``(chosen checkpoint index, table of every scored candidate)`` among ``screen``'s checkpoints
     (``score_fn(env, path, rule, workers)``: :func:`score_policy`'s dict; ``buffers``: each checkpoint's
-    :func:`buffer_prediction`, whose checks rank after the replay size)."""
+    :func:`buffer_prediction`, whose checks rank after the replay size; ``known``: rows of an earlier
+    table, reused for a candidate with the same policy sha256 and :func:`scoring_settings`)."""
     target = get_target(f"{env}-medium-v2").normalized_mean
     screened = np.array([normalized_score(env, e["return_mean"]) for e in screen])
     order = np.argsort(np.abs(screened - target), kind="stable")[: rule.candidates]
+    settings = scoring_settings(rule)
     table = []
     for i in sorted(int(j) for j in order):
-        s = (score_fn or score_policy)(env, paths[i], rule, workers)
+        sha = file_sha256(paths[i]) if pathlib.Path(paths[i]).is_file() else None
+        before = next(
+            (r for r in known or [] if sha and r.get("policy_sha256") == sha and r.get("scoring") == settings), None
+        )
+        s = before if before is not None else (score_fn or score_policy)(env, paths[i], rule, workers)
+        s = {k: s[k] for k in SCORE_KEYS}
         row = {"checkpoint": i, "env_steps": env_steps[i], **s, **judge(s, env, env_steps[i])}
         if buffers is not None:
             row |= {**buffers[i], **judge_buffer(buffers[i], env)}
-        table.append(row)
+        table.append(row | {"policy_sha256": sha, "scoring": settings})
     in_band = [r for r in table if r["return_ok"] and r["length_ok"]]
     if not in_band:
         raise NoCheckpointInBand(_advice(env, table, target), table)

@@ -11,6 +11,7 @@ from cocoa_jax import data as data_lib
 from cocoa_jax.cocoa.pipeline import CocoaPipelineConfig
 
 EVAL_BACKENDS = ("auto", "mjx", "cpu")
+MODEL_BUFFER_FORMATS = ("rows", "replay")
 CPU_EVAL_GROUP = 10  # the automatic eval_group with the CPU evaluator, and its floor with MJX
 MJX_EVAL_BATCH = 1024  # episodes per MJX evaluation call the automatic eval_group aims for
 # The automatic eval_group keeps its [G, S] actor buffer (on the device and in every checkpoint) under
@@ -62,6 +63,11 @@ class TrainConfig:
     # the policy's input (tinkoff-ai/CORL's `normalize`, on in its BC and TD3+BC; the Kit has none).
     # Model-free and alone only: model rollouts and anchors live in the raw state space.
     normalize_states: bool = False
+    # MOPO, MOBILE: how checkpoints hold the model buffer: "rows" (the ring as it is) or "replay" (the
+    # record of its last rollouts, run again on resume: megabytes instead of gigabytes, to move a run
+    # between machines; see train.model_buffer). replay_rollouts: the record's length (None: automatic).
+    model_buffer_checkpoint: str = "rows"
+    replay_rollouts: int | None = None
 
     @property
     def needs_frozen_models(self) -> bool:
@@ -69,6 +75,11 @@ class TrainConfig:
         return self.cocoa or algos.run_defaults(self.algo).needs_dynamics
 
     def __post_init__(self):
+        if self.model_buffer_checkpoint not in MODEL_BUFFER_FORMATS:
+            raise ValueError(
+                f"TrainConfig.model_buffer_checkpoint={self.model_buffer_checkpoint!r}: expected one of "
+                f"{MODEL_BUFFER_FORMATS}"
+            )
         if self.eval_backend not in EVAL_BACKENDS:
             raise ValueError(f"TrainConfig.eval_backend={self.eval_backend!r}: expected one of {EVAL_BACKENDS}")
         if self.algo not in algos.registered():
@@ -94,6 +105,7 @@ class TrainConfig:
             "eval_group",
             "last_k",
             "checkpoint_every",
+            "replay_rollouts",
         ):
             if getattr(self, name) is not None and getattr(self, name) < 1:  # eval_group None: automatic
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")

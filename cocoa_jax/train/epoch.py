@@ -24,6 +24,7 @@ from flax import struct
 from cocoa_jax import algos
 from cocoa_jax import data as data_lib
 from cocoa_jax.data.ring import RingBuffer, ring_init, ring_push, ring_sample
+from cocoa_jax.train.model_buffer import init_record, record_rollout, replay_capacity
 
 
 class Carry(struct.PyTreeNode):
@@ -31,6 +32,7 @@ class Carry(struct.PyTreeNode):
 
     agent: Any  # the algorithm's state
     buffer: RingBuffer | None = None  # model rows (Algorithm.collect); None: the dataset alone
+    rollouts: RingBuffer | None = None  # the last rollouts' record (model_buffer), to checkpoint the rows by
 
 
 def scan_mean_metrics(step: Callable, state, xs, unroll: int = 1):
@@ -90,6 +92,20 @@ def init_buffer(algo: algos.Algorithm, agent_one, data: data_lib.Batch) -> RingB
     return ring_init(jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), rows), algo.collect.capacity)
 
 
+def init_rollout_record(algo: algos.Algorithm, agent_one, data: data_lib.Batch, requested: int | None) -> RingBuffer:
+    """An empty record of the last rollouts for one seed (``model_buffer``), of ``replay_capacity`` slots."""
+    collect = algo.collect
+    if collect is None or collect.policy is None or collect.with_policy is None:
+        raise ValueError(
+            "TrainConfig.model_buffer_checkpoint='replay' needs an algorithm whose ModelRollouts has policy "
+            "and with_policy (how a rollout's actor is taken out and put back); use 'rows'"
+        )
+    key = jax.random.key(0)
+    _, valid = jax.eval_shape(collect.rollout, agent_one, data, key)
+    k = replay_capacity(collect, valid.shape[0], requested)
+    return init_record(jax.eval_shape(collect.policy, agent_one), key, k)
+
+
 def _updates(algo: algos.Algorithm, batch_fn: Callable, agent, keys: jax.Array):
     """Scan ``update(state, batch_fn(state, k_batch), k_update)`` over ``keys``; mean metrics."""
 
@@ -120,8 +136,13 @@ def _periods(algo: algos.Algorithm, carry: Carry, data, anchors, key: jax.Array,
     def period(c: Carry, xs):
         k_collect, ks = xs
         rows, valid = collect.rollout(c.agent, data, k_collect)
-        assert c.buffer is not None
-        c = c.replace(buffer=ring_push(c.buffer, rows, valid))
+        buffer = c.buffer
+        assert buffer is not None
+        if c.rollouts is not None:
+            assert collect.policy is not None  # a record is kept only for algorithms that can replay
+            count = valid.sum(dtype=jnp.int32)
+            c = c.replace(rollouts=record_rollout(c.rollouts, collect.policy(c.agent), k_collect, buffer, count))
+        c = c.replace(buffer=ring_push(buffer, rows, valid))
         agent, m = _updates(
             algo, lambda st, k: mixed_rows(algo, c.replace(agent=st), data, anchors, k, batch_size), c.agent, ks
         )

@@ -30,10 +30,10 @@ from cocoa_jax import data as data_lib
 from cocoa_jax.cocoa.pipeline import FitInterrupted
 from cocoa_jax.run_io import CheckpointStore, RunLogger, atomic_write_json, jsonable, plot_learning_curves
 from cocoa_jax.sharding import SeedSharding, seed_sharding
-from cocoa_jax.train import curve, models, resume
+from cocoa_jax.train import curve, model_buffer, models, resume
 from cocoa_jax.train.config import TrainConfig
 from cocoa_jax.train.dataset import load_raw, normalized_act, prepare_transitions
-from cocoa_jax.train.epoch import Carry, epoch_keys, init_buffer, make_epoch_fn
+from cocoa_jax.train.epoch import Carry, epoch_keys, init_buffer, init_rollout_record, make_epoch_fn
 from cocoa_jax.train.progress import RunClock, headline, progress_bar
 
 log = logging.getLogger(__name__)
@@ -102,6 +102,7 @@ class RunState:
     history: list[dict]  # every epoch's row so far
     held: list[dict]  # rows waiting for their curve group's scores
     logger: RunLogger | None = None
+    inexact_resumes: list[int] = dataclasses.field(default_factory=list)  # epochs (see train.model_buffer)
 
 
 @functools.lru_cache(maxsize=16)
@@ -174,7 +175,7 @@ def _set_up(cfg: TrainConfig, workdir: pathlib.Path, clock: RunClock, progress: 
     algo = models.run_algorithm(cfg.algo, obs_dim, act_dim, algo_cfg, cfg.cocoa_pipeline.seeker if cfg.cocoa else None)
     if cfg.normalize_states:  # evaluation feeds raw observations
         algo = normalized_act(algo, data_info["state_mean"], data_info["state_std"])
-    carry = _initial_carry(algo, keys, cocoa_state, device_data, placement)
+    carry = _initial_carry(cfg, algo, keys, cocoa_state, device_data, placement)
     anchors = None
     if cfg.cocoa and cfg.precompute_anchors:
         log.info("precomputing the anchors of %d rows for %d seeds", device_data.observations.shape[0], cfg.num_seeds)
@@ -228,13 +229,20 @@ def _frozen_models(
     return placement.seeds(cocoa_state), info
 
 
-def _initial_carry(algo: algos.Algorithm, keys: RunKeys, cocoa_state, data, placement: SeedSharding) -> Carry:
+def _initial_carry(
+    cfg: TrainConfig, algo: algos.Algorithm, keys: RunKeys, cocoa_state, data, placement: SeedSharding
+) -> Carry:
     agent = placement.seeds(_init_fn(algo)(keys.init, cocoa_state))
-    buffer = init_buffer(algo, jax.tree.map(lambda x: x[0], agent), data)
-    if buffer is not None:
-        n = keys.init.shape[0]
-        buffer = placement.seeds(jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape).copy(), buffer))
-    return Carry(agent=agent, buffer=buffer)
+    one = jax.tree.map(lambda x: x[0], agent)
+    buffer = init_buffer(algo, one, data)
+    if buffer is None:
+        return Carry(agent=agent)
+    n = keys.init.shape[0]
+    per_seed = lambda tree: placement.seeds(jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape).copy(), tree))
+    record = None
+    if cfg.model_buffer_checkpoint == "replay":
+        record = per_seed(init_rollout_record(algo, one, data, cfg.replay_rollouts))
+    return Carry(agent=agent, buffer=per_seed(buffer), rollouts=record)
 
 
 def _restore(setup: Setup, carry: Carry, clock: RunClock) -> RunState:
@@ -251,7 +259,13 @@ def _restore(setup: Setup, carry: Carry, clock: RunClock) -> RunState:
         tree, meta = restored
         refill = lambda full, part: full.at[: part.shape[0]].set(part)
         agent = tree["states"].replace(cocoa=carry.agent.cocoa)
-        run.carry = setup.placement.seeds(Carry(agent=agent, buffer=tree.get("buffer")))
+        buffer, run.inexact_resumes = tree.get("buffer"), list(meta.get("inexact_resumes", []))
+        if carry.buffer is not None and buffer is None:  # saved as the record of its rollouts
+            buffer, exact = model_buffer.regenerate(
+                setup.algo, agent, tree["rollouts"], setup.data, carry.buffer, meta["model_buffer"]
+            )
+            run.inexact_resumes += [] if exact else [meta["epoch"]]
+        run.carry = setup.placement.seeds(Carry(agent=agent, buffer=buffer, rollouts=tree.get("rollouts")))
         run.snapshots = jax.tree.map(refill, snapshots, tree["snapshots"])
         group.buffer = jax.tree.map(refill, group.buffer, tree["curve"])
         group.epochs = list(meta["pending_evals"])
@@ -350,14 +364,19 @@ def _write_held(run: RunState) -> None:
 
 
 def _save(setup: Setup, run: RunState, clock: RunClock, epoch: int) -> None:
+    buffer = model_buffer.save_format(run.carry.rollouts, run.carry.buffer)
     tree = resume.checkpoint_tree(
-        run.carry, run.snapshots, run.group.buffer, resume.filled_snapshots(setup.cfg, epoch), len(run.group.epochs)
+        run.carry,
+        run.snapshots,
+        run.group.buffer,
+        resume.filled_snapshots(setup.cfg, epoch),
+        len(run.group.epochs),
+        rows=buffer.get("format", "rows") == "rows",
     )
-    setup.store.save(
-        epoch,
-        tree,
-        {"epoch": epoch, "history": run.history, "pending_evals": run.group.epochs, "cost": clock.run_cost(epoch)},
-    )
+    meta = {"epoch": epoch, "history": run.history, "pending_evals": run.group.epochs, "cost": clock.run_cost(epoch)}
+    if buffer:
+        meta |= {"model_buffer": buffer, "inexact_resumes": run.inexact_resumes}
+    setup.store.save(epoch, tree, meta)
 
 
 def _show(bar, metrics: dict, history: list[dict]) -> None:
@@ -408,6 +427,7 @@ def _finish(setup: Setup, run: RunState, clock: RunClock) -> dict[str, Any]:
         "best_score_mean": float(best_per_seed.mean()),
         "best_score_std": float(best_per_seed.std()),
         "data": setup.record["data"],
+        **({"inexact_resumes": run.inexact_resumes} if run.inexact_resumes else {}),
         **clock.summary(cfg.epochs, cfg.steps_per_epoch),
         "workdir": str(setup.workdir),
     }

@@ -1,10 +1,12 @@
 """A run directory's checkpoint layout and the checks that a resumed run is the run that was started.
 
 Step checkpoints hold ``{"states": agent [S] (without the frozen COCOA models, saved once apart as
-"cocoa_models"), "buffer": model rows [S] (algorithms with rollouts only), "snapshots": the last-k
-actors taken so far [k', S], "curve": the pending learning-curve group [g, S]}`` and a JSON meta
-(epoch, log rows, pending curve epochs, the run's cost so far). The two actor buffers are saved only as
-far as they are filled, so a run stopped between curve groups is at its smallest.
+"cocoa_models"), "buffer": model rows [S] (algorithms with rollouts, unless the record replaces them),
+"rollouts": the record of the last rollouts [S] (``model_buffer_checkpoint="replay"``), "snapshots": the
+last-k actors taken so far [k', S], "curve": the pending learning-curve group [g, S]}`` and a JSON meta
+(epoch, log rows, pending curve epochs, the run's cost so far, ``model_buffer``: "rows" or "replay" and
+the rows' fingerprint). The two actor buffers are saved only as far as they are filled, so a run stopped
+between curve groups is at its smallest.
 """
 
 from __future__ import annotations
@@ -61,15 +63,18 @@ def filled_snapshots(cfg: TrainConfig, epoch: int) -> int:
     return min(last_k, max(0, epoch - (cfg.epochs - last_k)))
 
 
-def checkpoint_tree(carry, snapshots, curve, n_snapshots: int, n_curve: int) -> dict[str, Any]:
-    """What a step checkpoint holds (see the module docstring)."""
+def checkpoint_tree(carry, snapshots, curve, n_snapshots: int, n_curve: int, rows: bool = True) -> dict[str, Any]:
+    """What a step checkpoint holds (see the module docstring); ``rows``: the model buffer's rows, not only
+    the record of its rollouts."""
     tree = {
         "states": carry.agent.replace(cocoa=None),
         "snapshots": jax.tree.map(lambda b: b[:n_snapshots], snapshots),
         "curve": jax.tree.map(lambda b: b[:n_curve], curve),
     }
-    if carry.buffer is not None:
+    if carry.buffer is not None and (rows or carry.rollouts is None):
         tree["buffer"] = carry.buffer
+    if carry.rollouts is not None:
+        tree["rollouts"] = carry.rollouts
     return tree
 
 
@@ -78,6 +83,9 @@ def restore_template(cfg: TrainConfig, carry, snapshots, curve):
 
     def template(meta):
         n_snapshots, n_curve = filled_snapshots(cfg, meta["epoch"]), len(meta["pending_evals"])
-        return jax.eval_shape(lambda c, s, g: checkpoint_tree(c, s, g, n_snapshots, n_curve), carry, snapshots, curve)
+        rows = meta.get("model_buffer", {}).get("format", "rows") == "rows"
+        return jax.eval_shape(
+            lambda c, s, g: checkpoint_tree(c, s, g, n_snapshots, n_curve, rows), carry, snapshots, curve
+        )
 
     return template
