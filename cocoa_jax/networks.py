@@ -49,6 +49,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from cocoa_jax.fused_bilinear import fused_bilinear_head
+from cocoa_jax.mixed_precision import low_precision_matmul
 
 Array = jax.Array
 
@@ -90,7 +91,9 @@ class Linear(nn.Module):
     """Dense layer whose bias init may depend on fan_in (needed for torch-style init).
 
     ``dtype``: compute dtype (None: the input's). Parameters stay float32 either way; with bfloat16 the
-    input and weights are cast and the matmul accumulates in float32 on the tensor cores.
+    input and weights are cast, the matmul accumulates in float32 on the tensor cores and writes bf16, and
+    its backward runs on bf16 cotangents with a float32 weight gradient
+    (:func:`cocoa_jax.mixed_precision.low_precision_matmul`); the bias is added in float32.
     """
 
     features: int
@@ -102,9 +105,8 @@ class Linear(nn.Module):
         kernel, bias = _linear_params(self, x.shape[-1], self.features, self.init_scheme)
         if self.dtype is None:
             return x @ kernel + bias
-        # bf16 operands, float32 accumulation and bias, then back to the compute dtype.
-        y = jnp.matmul(x.astype(self.dtype), kernel.astype(self.dtype), preferred_element_type=jnp.float32)
-        return (y + bias).astype(self.dtype)
+        y = low_precision_matmul(x.astype(self.dtype), kernel, jnp.dtype(self.dtype))
+        return (y.astype(jnp.float32) + bias).astype(self.dtype)
 
 
 def _linear_params(mdl: nn.Module, fan_in: int, features: int, init_scheme: str) -> tuple[Array, Array]:

@@ -15,7 +15,7 @@ LAYERS = (
     ("prng", "run_io", "sharding", "chunks", "optim"),  # utilities
     ("data",),
     ("envs",),
-    ("fused_bilinear",),
+    ("fused_bilinear", "mixed_precision"),
     ("networks",),
     ("dynamics",),
     ("cocoa",),
