@@ -105,7 +105,7 @@ class Linear(nn.Module):
         kernel, bias = _linear_params(self, x.shape[-1], self.features, self.init_scheme)
         if self.dtype is None:
             return x @ kernel + bias
-        y = low_precision_matmul(x.astype(self.dtype), kernel, jnp.dtype(self.dtype))
+        y: Array = low_precision_matmul(x.astype(self.dtype), kernel, jnp.dtype(self.dtype))  # pyright: ignore[reportAssignmentType]  # custom_vjp's return type is opaque
         return (y.astype(jnp.float32) + bias).astype(self.dtype)
 
 
