@@ -12,6 +12,11 @@ between the passes. The backward is the closed form of LayerNorm's VJP composed 
 dŷ_f = dz_N∘ĝ, dx̂ = γ∘dŷ, dy = ρ(dx̂ − mean(dx̂) − x̂·mean(dx̂∘x̂)), then dh = dy Wᵀ, dW = hᵀdy, db = Σ_r dy.
 
 Arrays are stacked over the two nets (axis 0: 0 = f, 1 = g), as the block stores its parameters.
+
+With bfloat16 activations (``compute_dtype=bfloat16``) the three GEMMs (y, dh, dW) take bf16 operands: the
+kernel is rounded to bf16 once, y and dh come out in bf16, dW in float32; the statistics, LayerNorm,
+product and the parameter gradients are float32, with G, c, w̄ built from the same bf16-rounded kernel the
+GEMM uses, so that μ and var are those of the y it computes.
 """
 
 from __future__ import annotations
@@ -27,13 +32,10 @@ SUPPORTED_DTYPES = (jnp.dtype(jnp.float32), jnp.dtype(jnp.float64))
 
 
 def head_dtype(*arrays: Array) -> jnp.dtype:
-    """The common compute dtype of the head's operands; float32 or float64 only."""
+    """The math dtype of the head's parameters and statistics; float32 or float64 only."""
     dt = jnp.dtype(jnp.result_type(*arrays))
     if dt not in SUPPORTED_DTYPES:
-        raise ValueError(
-            f"NetConfig.fused_head=True supports float32 (and float64) only, got operands of dtype {dt}; "
-            "use fused_head=False with compute_dtype='bfloat16'"
-        )
+        raise ValueError(f"NetConfig.fused_head=True keeps its parameters in float32 (or float64), got dtype {dt}")
     return dt
 
 
@@ -56,8 +58,9 @@ def ln_stats(h: Array, kernel: Array, bias: Array, eps: float) -> tuple[Array, A
 
 
 def _normalised(h, kernel, bias, mu, rho):
-    """x̂ = (h W + b − μ)ρ, [2, R, N]: the one N-wide quantity both passes form (never a residual)."""
-    y = jnp.matmul(h, kernel) + bias[:, None, :]
+    """x̂ = (h W + b − μ)ρ, [2, R, N]: the one N-wide quantity both passes form (never a residual). The GEMM
+    runs in h's dtype (``kernel`` already in it); the rest in the statistics' dtype."""
+    y = jnp.matmul(h, kernel).astype(mu.dtype) + bias[:, None, :]
     return (y - mu[..., None]) * rho[..., None]
 
 
@@ -67,8 +70,9 @@ def _segment_sum(x: Array, d: int) -> Array:
 
 
 def _fwd(h, kernel, bias, scale, beta, d, eps):
-    mu, rho = ln_stats(h, kernel, bias, eps)
-    xhat = _normalised(h, kernel, bias, mu, rho)
+    k_gemm = kernel.astype(h.dtype)  # rounded once; the statistics use the same values
+    mu, rho = ln_stats(h.astype(bias.dtype), k_gemm.astype(bias.dtype), bias, eps)
+    xhat = _normalised(h, k_gemm, bias, mu, rho)
     fg = scale[:, None, :] * xhat + beta[:, None, :]
     z = _segment_sum(fg[0] * fg[1], d)
     return z, (h, kernel, bias, scale, beta, mu, rho)
@@ -77,7 +81,8 @@ def _fwd(h, kernel, bias, scale, beta, d, eps):
 def _bwd(d, eps, res, dz):
     del eps  # only through ρ, which is saved
     h, kernel, bias, scale, beta, mu, rho = res
-    xhat = _normalised(h, kernel, bias, mu, rho)
+    k_gemm = kernel.astype(h.dtype)
+    xhat = _normalised(h, k_gemm, bias, mu, rho)
     fg = scale[:, None, :] * xhat + beta[:, None, :]
     dz_n = jnp.repeat(dz, d, axis=-1)  # each z_t's cotangent over its d columns
     d_fg = dz_n[None] * fg[::-1]  # d f̂ = dz_N∘ĝ, d ĝ = dz_N∘f̂
@@ -86,10 +91,10 @@ def _bwd(d, eps, res, dz):
     d_xhat = scale[:, None, :] * d_fg
     a1 = d_xhat.mean(-1, keepdims=True)
     a2 = (d_xhat * xhat).mean(-1, keepdims=True)
-    dy = rho[..., None] * (d_xhat - a1 - xhat * a2)
-    dh = jnp.matmul(dy, jnp.swapaxes(kernel, -1, -2))
-    d_kernel = jnp.matmul(jnp.swapaxes(h, -1, -2), dy)
-    d_bias = jnp.sum(dy, axis=1)
+    dy = (rho[..., None] * (d_xhat - a1 - xhat * a2)).astype(h.dtype)
+    dh = jnp.matmul(dy, jnp.swapaxes(k_gemm, -1, -2))
+    d_kernel = jnp.matmul(jnp.swapaxes(h, -1, -2), dy, preferred_element_type=kernel.dtype)
+    d_bias = jnp.sum(dy, axis=1, dtype=bias.dtype)
     grads = (dh, d_kernel, d_bias, d_scale, d_beta)
     return tuple(g.astype(p.dtype) for g, p in zip(grads, (h, kernel, bias, scale, beta), strict=True))
 
@@ -106,8 +111,9 @@ def fused_bilinear_head(h: Array, kernel: Array, bias: Array, scale: Array, beta
     """z [*batch, T] from stacked last hidden activations h [2, *batch, K] and the stacked parameters of the
     last Linear (kernel [2, K, N], bias [2, N]) and its LayerNorm (scale, beta [2, N]); N = T·d.
 
-    Equals the unfused Linear -> LayerNorm(ε) -> Σ_k f̂_{t,k} ĝ_{t,k}; computed in the operands' common dtype
-    (float32 or float64; ValueError otherwise).
+    Equals the unfused Linear -> LayerNorm(ε) -> Σ_k f̂_{t,k} ĝ_{t,k}. The parameters' common dtype (float32
+    or float64; ValueError otherwise) is the math dtype and z's; the GEMMs run in h's, which may also be
+    bfloat16 (mixed precision, see the module docstring).
     """
     n = kernel.shape[-1]
     if h.shape[0] != 2 or kernel.shape[0] != 2 or n % d:
@@ -115,8 +121,9 @@ def fused_bilinear_head(h: Array, kernel: Array, bias: Array, scale: Array, beta
             f"fused_bilinear_head needs stacked f/g operands and N % d == 0, got h {h.shape}, "
             f"kernel {kernel.shape}, d={d}"
         )
-    dt = head_dtype(h, kernel, bias, scale, beta)
+    dt = head_dtype(kernel, bias, scale, beta)
+    gemm = jnp.dtype(h.dtype) if jnp.dtype(h.dtype) == jnp.bfloat16 else dt
     batch = h.shape[1:-1]
-    rows = h.reshape(2, math.prod(batch), h.shape[-1]).astype(dt)
+    rows = h.reshape(2, math.prod(batch), h.shape[-1]).astype(gemm)
     z = _head(rows, kernel.astype(dt), bias.astype(dt), scale.astype(dt), beta.astype(dt), d, float(eps))
     return z.reshape(*batch, n // d)

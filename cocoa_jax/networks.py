@@ -207,8 +207,8 @@ class BilinearBlock(nn.Module):
 
     ``fused_head``: the last f/g Linear, its LayerNorm and the product run as one custom-VJP function
     (:func:`cocoa_jax.fused_bilinear.fused_bilinear_head`: LN statistics from the K-wide input, y recomputed
-    in the backward), with the same parameter tree. Needs ``layernorm`` and a float32 (or float64) compute
-    dtype; ValueError otherwise.
+    in the backward), with the same parameter tree; its GEMMs run in the compute dtype. Needs ``layernorm``;
+    ValueError otherwise.
     """
 
     tr_hidden_dims: Sequence[int]
@@ -239,8 +239,6 @@ class BilinearBlock(nn.Module):
     def _fused(self, uv: Array, n: int) -> Array:
         if not self.layernorm:
             raise ValueError("NetConfig.fused_head=True needs tr_layernorm=True (it fuses the LayerNorm)")
-        if self.dtype is not None and jnp.dtype(self.dtype) not in (jnp.float32, jnp.float64):
-            raise ValueError(f"NetConfig.fused_head=True supports compute_dtype='float32' only, got {self.dtype}")
         heads = nn.vmap(
             MLPHeadParams, variable_axes={"params": 0}, split_rngs={"params": True}, in_axes=0, out_axes=0, axis_size=2
         )(self.tr_hidden_dims, n, self.init_scheme, self.dtype, name="fg")
@@ -268,7 +266,7 @@ class NetConfig:
     # 'bfloat16' (mixed precision: float32 parameters, optimiser and heads; bf16 activations and
     # matmuls with float32 accumulation; halves the memory traffic of CQL+COCOA's 8192-wide layers).
     compute_dtype: str = "float32"
-    # cocoa only: fuse the last f/g layer, its LayerNorm and the product (fused_bilinear.py); float32, tr_layernorm
+    # cocoa only: fuse the last f/g layer, its LayerNorm and the product (fused_bilinear.py); needs tr_layernorm
     fused_head: bool = False
 
     def __post_init__(self):
@@ -281,11 +279,8 @@ class NetConfig:
                 "NetConfig with cocoa=True needs non-empty tr_hidden_dims and embedding_dim >= 1, got "
                 f"tr_hidden_dims={self.tr_hidden_dims}, embedding_dim={self.embedding_dim}"
             )
-        if self.fused_head and (self.compute_dtype != "float32" or not self.tr_layernorm):
-            raise ValueError(
-                "NetConfig.fused_head=True needs compute_dtype='float32' and tr_layernorm=True, got "
-                f"compute_dtype={self.compute_dtype!r}, tr_layernorm={self.tr_layernorm}"
-            )
+        if self.fused_head and not self.tr_layernorm:
+            raise ValueError("NetConfig.fused_head=True needs tr_layernorm=True (it fuses the LayerNorm)")
 
 
 CPU_BF16_XLA_FLAG = "--xla_cpu_experimental_ynn_fusion_type="

@@ -77,7 +77,7 @@ flags.DEFINE_bool(
     "fused_head",
     False,
     "+COCOA: the bilinear block's last f/g layer, LayerNorm and product as one custom-VJP function "
-    "(NetConfig.fused_head; float32 only)",
+    "(NetConfig.fused_head; its GEMMs in --compute_dtype)",
 )
 flags.DEFINE_integer("unroll", 1, "lax.scan unroll factor of the update loop (fewer loop iterations per update)")
 flags.DEFINE_integer("repeats", 3, "timed runs per config (best is reported)")

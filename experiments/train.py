@@ -58,6 +58,12 @@ flags.DEFINE_bool(
     False,
     "standardise observations by the dataset's mean and std (CORL's BC and TD3+BC; model-free, alone)",
 )
+flags.DEFINE_bool(
+    "fused_head",
+    False,
+    "+COCOA: the bilinear block's last f/g layer, LayerNorm and product as one custom-VJP function "
+    "(NetConfig.fused_head: no [rows, 8192] tensor kept for the backward)",
+)
 flags.DEFINE_enum(
     "model_buffer_checkpoint",
     "rows",
@@ -198,6 +204,7 @@ def build_config():
         dataset_size=FLAGS.dataset_size,
         algo_overrides=tuple(sorted(overrides.items())),
         compute_dtype=FLAGS.compute_dtype,
+        fused_head=FLAGS.fused_head,
         cocoa_pipeline=CocoaPipelineConfig(dynamics_max_epochs=FLAGS.dynamics_max_epochs),
         cocoa_models_from=FLAGS.cocoa_models_from,
         normalize_states=FLAGS.normalize_states,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -9,6 +11,7 @@ import numpy as np
 import pytest
 
 from cocoa_jax.fused_bilinear import fused_bilinear_head, ln_stats
+from cocoa_jax.mixed_precision import low_precision_matmul
 from cocoa_jax.networks import LN_EPS, BilinearBlock, NetConfig, make_critic
 
 
@@ -30,6 +33,17 @@ def _plain_head(h, kernel, bias, scale, beta, d, eps):
     ln = nn.LayerNorm(epsilon=eps)
     fg = jnp.stack([ln.apply({"params": {"scale": scale[i], "bias": beta[i]}}, y[i]) for i in range(2)])
     prod = fg[0] * fg[1]
+    return prod.reshape(*prod.shape[:-1], -1, d).sum(-1)
+
+
+def _plain_bf16_head(h, kernel, bias, scale, beta, d, eps):
+    """What the unfused bf16 block computes: bf16 GEMM output plus bias, LayerNorm in bf16 (float32
+    statistics), the product accumulated in float32."""
+    gemm = jax.vmap(lambda x, k: low_precision_matmul(x, k, jnp.dtype(jnp.bfloat16)))(h, kernel)
+    y = (gemm.astype(jnp.float32) + bias[:, None, :]).astype(jnp.bfloat16)
+    ln = nn.LayerNorm(epsilon=eps, dtype=jnp.bfloat16)
+    fg = jnp.stack([ln.apply({"params": {"scale": scale[i], "bias": beta[i]}}, y[i]) for i in range(2)])
+    prod = fg[0].astype(jnp.float32) * fg[1].astype(jnp.float32)
     return prod.reshape(*prod.shape[:-1], -1, d).sum(-1)
 
 
@@ -172,14 +186,57 @@ def test_residuals_hold_no_row_by_n_tensor():
     assert sorted(s for s in fused if n in s) == sorted([(2, k, n), (2, n), (2, n), (2, n)])
 
 
-def test_fused_head_rejects_bf16_and_no_layernorm():
-    with pytest.raises(ValueError, match="fused_head"):
-        NetConfig(cocoa=True, compute_dtype="bfloat16", fused_head=True)
+def test_fused_head_rejects_no_layernorm_and_bf16_parameters():
     with pytest.raises(ValueError, match="fused_head"):
         NetConfig(cocoa=True, tr_layernorm=False, fused_head=True)
     ops = [x.astype(jnp.bfloat16) for x in _head_operands(jax.random.key(8), 3, 4, 2, 3, jnp.float32)]
     with pytest.raises(ValueError, match="fused_head"):
-        fused_bilinear_head(*ops, 3, LN_EPS)
+        fused_bilinear_head(*ops, 3, LN_EPS)  # bf16 activations are fine, bf16 parameters are not
     u = jnp.ones((3, 4))
     with pytest.raises(ValueError, match="fused_head"):
         BilinearBlock((5, 2), 3, layernorm=False, fused_head=True).init(jax.random.key(0), u, u)
+
+
+def _bf16_dots(fn, *args):
+    """(bf16-operand dots, other dots) in the jaxpr of ``jax.grad`` of ``fn`` (custom_vjp bodies included)."""
+    from tests.test_mixed_precision import _dots
+
+    dots = _dots(jax.make_jaxpr(jax.grad(fn, argnums=tuple(range(len(args)))))(*args).jaxpr)
+    low = [e for e in dots if all(v.aval.dtype == jnp.bfloat16 for v in e.invars)]
+    return low, [e for e in dots if e not in low]
+
+
+def test_bf16_head_gemms_take_bf16_operands_and_match_float64():
+    """bf16 activations, float32 parameters at K = T = 256, d = 32 (N = 8192), R = 64.
+
+    Known answer: the head in float64 from the same bf16-rounded h and kernel. The GEMMs write y and the
+    backward's dy in bf16 (relative rounding 2⁻⁹), which LayerNorm and the sums carry to z and the
+    gradients at ~1e-3 of each leaf's largest entry; 2e-2 leaves margin and still catches a wrong term.
+    The plain bf16 block (LayerNorm in bf16) is measured the same way: the fused head is no less exact.
+    """
+    r, k, t, d = 64, 256, 256, 32
+    ops = list(_head_operands(jax.random.key(9), r, k, t, d, jnp.float32))
+    ops[0] = ops[0].astype(jnp.bfloat16)
+    w = jax.random.normal(jax.random.key(10), (r, t), jnp.float32)
+    fused = _loss(lambda *a: fused_bilinear_head(*a, d, LN_EPS), w)
+    low, other = _bf16_dots(fused, *ops)
+    assert len(low) == 4  # y, y again in the backward, dh, dW: the [rows, N] GEMMs
+    assert all(max(v.aval.shape[-2] for v in e.invars if v.aval.ndim > 1) <= k for e in other)  # stats only
+    errors = {}
+    for name, head in (("fused", fused_bilinear_head), ("plain", _plain_bf16_head)):
+        apply = functools.partial(lambda head, *a: head(*a, d, LN_EPS), head)
+        z = jax.jit(apply)(*ops)
+        g = jax.jit(jax.grad(_loss(apply, w), argnums=tuple(range(5))))(*ops)
+        assert z.dtype == jnp.float32 and g[0].dtype == jnp.bfloat16 and g[1].dtype == jnp.float32
+        with jax.enable_x64(True):
+            ref_ops = [x.astype(jnp.float64) for x in (ops[0], ops[1].astype(jnp.bfloat16), *ops[2:])]
+            w64 = w.astype(jnp.float64)
+            z_ref = _plain_head(*ref_ops, d, LN_EPS)
+            g_ref = jax.grad(_loss(lambda *a: _plain_head(*a, d, LN_EPS), w64), argnums=tuple(range(5)))(*ref_ops)
+            errors[name] = (
+                _max_rel(z.astype(jnp.float64), z_ref),
+                _max_rel([x.astype(jnp.float64) for x in g], list(g_ref)),
+            )
+    (err_z, err_g), (plain_z, plain_g) = errors["fused"], errors["plain"]
+    assert err_z < 2e-2 and err_g < 2e-2, errors
+    assert err_z <= 1.5 * plain_z and err_g <= 1.5 * plain_g, errors

@@ -305,13 +305,14 @@ from cocoa_jax import networks as N
 k = jax.random.PRNGKey(0)
 obs = jax.random.normal(k, (5, 11)); act = jax.random.uniform(k, (31, 5, 3), minval=-1, maxval=1); anc = 0.9 * obs
 out = {}
-for dt in ("float32", "bfloat16"):
-    cfg = N.NetConfig(cocoa=True, hidden_dims=(32, 32), tr_hidden_dims=(16,), embedding_dim=2, compute_dtype=dt)
+for dt, fused in (("float32", False), ("bfloat16", False), ("bfloat16", True)):
+    cfg = N.NetConfig(cocoa=True, hidden_dims=(32, 32), tr_hidden_dims=(16,), embedding_dim=2, compute_dtype=dt,
+                      fused_head=fused)
     c = N.make_critic(cfg, 2)
     p = c.init(k, obs, act[0], anc)
     q = jax.jit(c.apply)(p, obs, act, anc)
     g = jax.jit(jax.grad(lambda p: c.apply(p, obs, act, anc).mean()))(p)
-    out[dt] = {"q": q.tolist(), "q_dtype": str(q.dtype),
+    out[dt + ("_fused" if fused else "")] = {"q": q.tolist(), "q_dtype": str(q.dtype),
                "param_dtypes": sorted({str(x.dtype) for x in jax.tree.leaves(p)}),
                "grad_dtypes": sorted({str(x.dtype) for x in jax.tree.leaves(g)}),
                "grad_finite": all(bool(jnp.isfinite(x).all()) for x in jax.tree.leaves(g))}
@@ -338,13 +339,15 @@ def test_bfloat16_trunk_matches_float32_and_keeps_float32_params():
     )
     assert res.returncode == 0, res.stderr[-2000:]
     out = json.loads(res.stdout.strip().splitlines()[-1])
-    q32, q16 = np.array(out["float32"]["q"]), np.array(out["bfloat16"]["q"])
-    assert q16.shape == q32.shape == (2, 31, 5)
-    assert out["bfloat16"]["q_dtype"] == "float32"  # heads stay float32
-    assert out["bfloat16"]["param_dtypes"] == ["float32"] and out["bfloat16"]["grad_dtypes"] == ["float32"]
-    assert out["bfloat16"]["grad_finite"]
-    err = np.abs(q16 - q32).max()
-    assert 0 < err < 0.02 * max(1.0, np.abs(q32).max()), err  # bf16 rounding, not a different network
+    q32 = np.array(out["float32"]["q"])
+    for name in ("bfloat16", "bfloat16_fused"):  # the plain bilinear block, and its fused head in bf16
+        q16 = np.array(out[name]["q"])
+        assert q16.shape == q32.shape == (2, 31, 5)
+        assert out[name]["q_dtype"] == "float32"  # heads stay float32
+        assert out[name]["param_dtypes"] == ["float32"] and out[name]["grad_dtypes"] == ["float32"]
+        assert out[name]["grad_finite"]
+        err = np.abs(q16 - q32).max()
+        assert 0 < err < 0.02 * max(1.0, np.abs(q32).max()), (name, err)  # bf16 rounding, not another network
 
 
 def test_bfloat16_on_cpu_without_flag_is_a_clear_error():

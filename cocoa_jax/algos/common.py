@@ -96,6 +96,13 @@ class AlgoConfig:
             return self
         return dataclasses.replace(self, net=dataclasses.replace(net, compute_dtype=compute_dtype))
 
+    def with_fused_head(self, fused_head: bool) -> AlgoConfig:
+        """This config with ``NetConfig.fused_head`` set (a no-op for networks without a bilinear block)."""
+        net = self.net_config()
+        if net.fused_head == fused_head:
+            return self
+        return dataclasses.replace(self, net=dataclasses.replace(net, fused_head=fused_head))
+
 
 # --------------------------------------------------------------------------------------------------
 # The per-epoch cosine LR (train states and the SGD step: cocoa_jax.optim)
