@@ -1,8 +1,8 @@
 """The model buffer in a checkpoint: its rows, or the record of the rollouts that wrote them.
 
 MOPO's and MOBILE's per-seed ring holds ``rollout_batch_size · rollout_length · retain_epochs`` rows
-(hopper at h = 5: 1.25M rows, 135 MB a seed; 245 MB with COCOA's anchors), too much to move a long run
-between machines. Yet a rollout's rows follow from the actor it rolled out with, its key, and the frozen
+(hopper alone at h = 5: 1.25M rows, 135 MB a seed; +COCOA at h = 10 with anchors: 2.5M rows, 490 MB),
+too much to move a long run between machines. Yet a rollout's rows follow from the actor it rolled out with, its key, and the frozen
 models and data; and where they went, from the ring's pointer before it. So with
 ``TrainConfig.model_buffer_checkpoint="replay"`` the carry keeps a small ring of the last K rollouts'
 (actor, key, pointer, size, rows kept), and a checkpoint holds that record instead of the rows. On
