@@ -77,3 +77,17 @@ def fake_sac_run(run, returns, env_step, histogram):
     return [
         {"checkpoint": i, "return_mean": r, "return_std": 1.0, "deterministic_mean": r} for i, r in enumerate(returns)
     ]
+
+
+def jaxpr_dots(jaxpr) -> list:
+    """Every dot_general of a jaxpr and its sub-jaxprs (custom_vjp bodies, pjit, ...)."""
+    found = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "dot_general":
+            found.append(eqn)
+        for p in eqn.params.values():
+            for sub in p if isinstance(p, (list, tuple)) else [p]:
+                inner = getattr(sub, "jaxpr", None)
+                if inner is not None:
+                    found += jaxpr_dots(getattr(inner, "jaxpr", inner))
+    return found

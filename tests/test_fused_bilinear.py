@@ -13,6 +13,7 @@ import pytest
 from cocoa_jax.fused_bilinear import fused_bilinear_head, ln_stats
 from cocoa_jax.mixed_precision import low_precision_matmul
 from cocoa_jax.networks import LN_EPS, BilinearBlock, NetConfig, make_critic
+from tests.helpers import jaxpr_dots
 
 
 def _head_operands(key, r, k, t, d, dtype):
@@ -199,9 +200,7 @@ def test_fused_head_rejects_no_layernorm_and_bf16_parameters():
 
 def _bf16_dots(fn, *args):
     """(bf16-operand dots, other dots) in the jaxpr of ``jax.grad`` of ``fn`` (custom_vjp bodies included)."""
-    from tests.test_mixed_precision import _dots
-
-    dots = _dots(jax.make_jaxpr(jax.grad(fn, argnums=tuple(range(len(args)))))(*args).jaxpr)
+    dots = jaxpr_dots(jax.make_jaxpr(jax.grad(fn, argnums=tuple(range(len(args)))))(*args).jaxpr)
     low = [e for e in dots if all(v.aval.dtype == jnp.bfloat16 for v in e.invars)]
     return low, [e for e in dots if e not in low]
 

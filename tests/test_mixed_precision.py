@@ -7,22 +7,9 @@ import numpy as np
 
 from cocoa_jax import networks as N
 from cocoa_jax.mixed_precision import low_precision_matmul
+from tests.helpers import jaxpr_dots
 
 BF16 = jnp.dtype(jnp.bfloat16)
-
-
-def _dots(jaxpr) -> list:
-    """Every dot_general of a jaxpr and its sub-jaxprs (custom_vjp bodies, pjit, ...)."""
-    found = []
-    for eqn in jaxpr.eqns:
-        if eqn.primitive.name == "dot_general":
-            found.append(eqn)
-        for p in eqn.params.values():
-            for sub in p if isinstance(p, (list, tuple)) else [p]:
-                inner = getattr(sub, "jaxpr", None)
-                if inner is not None:
-                    found += _dots(getattr(inner, "jaxpr", inner))
-    return found
 
 
 def test_all_three_gemms_of_a_bf16_linear_take_bf16_operands():
@@ -30,7 +17,7 @@ def test_all_three_gemms_of_a_bf16_linear_take_bf16_operands():
     x = jax.random.normal(jax.random.key(0), (2, 5, 32), jnp.bfloat16)
     params = layer.init(jax.random.key(1), x)
     loss = lambda p, x: layer.apply(p, x).astype(jnp.float32).sum()
-    dots = _dots(jax.make_jaxpr(jax.grad(loss, argnums=(0, 1)))(params, x).jaxpr)
+    dots = jaxpr_dots(jax.make_jaxpr(jax.grad(loss, argnums=(0, 1)))(params, x).jaxpr)
     assert len(dots) == 3  # y = xW, dx = dy Wᵀ, dW = xᵀ dy
     for eqn in dots:
         assert [v.aval.dtype for v in eqn.invars] == [BF16, BF16], eqn
