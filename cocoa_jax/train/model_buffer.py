@@ -2,9 +2,9 @@
 
 MOPO's and MOBILE's per-seed ring holds ``rollout_batch_size · rollout_length · retain_epochs`` rows
 (hopper alone at h = 5: 1.25M rows, 135 MB a seed; +COCOA at h = 10 with anchors: 2.5M rows, 490 MB),
-too much to move a long run between machines. Yet a rollout's rows follow from the actor it rolled out with, its key, and the frozen
-models and data; and where they went, from the ring's pointer before it. So with
-``TrainConfig.model_buffer_checkpoint="replay"`` the carry keeps a small ring of the last K rollouts'
+too much to move a long run between machines. Yet a rollout's rows follow from the actor it rolled out
+with, its key, and the frozen models and data; and where they went, from the ring's pointer before it.
+So with ``TrainConfig.model_buffer_checkpoint="replay"`` the carry keeps a small ring of the last K rollouts'
 (actor, key, pointer, size, rows kept), and a checkpoint holds that record instead of the rows. On
 resume the rollouts are run again, in order, into an empty ring, from the oldest one needed: the newest
 rollouts whose kept rows add up to the capacity (then every slot is rewritten, and holds what its last
