@@ -64,6 +64,13 @@ class CheckpointStore:
     def latest_step(self) -> int | None:
         return self._manager.latest_step()
 
+    def latest_meta(self) -> dict | None:
+        """The JSON meta of the newest checkpoint (its tree not read); None if there is none."""
+        step = self.latest_step()
+        if step is None:
+            return None
+        return self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+
     def restore_latest(self, template: Any | Callable[[dict], Any]) -> tuple[Any, dict] | None:
         """(tree, meta) of the newest checkpoint, shaped like ``template``; None if there is none.
 
@@ -73,7 +80,8 @@ class CheckpointStore:
         if step is None:
             return None
         if callable(template):
-            meta = self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+            meta = self.latest_meta()
+            assert meta is not None  # latest_step() found a checkpoint
             template = template(meta)
         abstract = _abstract(_drop_empty(template))
         out = self._manager.restore(

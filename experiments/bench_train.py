@@ -23,7 +23,6 @@ GPU:        PYTHONPATH=/tmp/site:. python -m experiments.bench_train --out=/tmp/
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import time
 
@@ -223,7 +222,7 @@ def bench_one(name: str, variant: str, num_seeds: int) -> dict:
     precomputed = cocoa and FLAGS.anchor_mode == "precomputed"
     config = _config(name, cocoa, FLAGS.tiny, FLAGS.horizon, FLAGS.compute_dtype)
     if FLAGS.fused_head and cocoa:
-        config = dataclasses.replace(config, net=dataclasses.replace(config.net_config(), fused_head=True))
+        config = config.with_fused_head(True)
     root = jax.random.PRNGKey(0)
     seed_keys = jax.random.split(root, num_seeds)
     data = _dataset(jax.random.fold_in(root, 1), FLAGS.dataset_size, obs_dim, act_dim)

@@ -165,13 +165,6 @@ def test_rollout_buffer_resumes_identically_and_mixes_batches(hopper_file, tmp_p
     assert log_rows(tmp_path / "straight")[-1]["metrics"]["model_rows"] == [CAPACITY] * 2
 
 
-def _meta_only(store):
-    import orbax.checkpoint as ocp
-
-    step = store.latest_step()
-    return store._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-
-
 @pytest.mark.parametrize("stop", [1, 3])
 def test_a_model_buffer_checkpointed_as_its_rollouts_resumes_identically(hopper_file, tmp_path, stop):
     """model_buffer_checkpoint="replay": the checkpoint holds the record of the last rollouts, not the
@@ -181,7 +174,7 @@ def test_a_model_buffer_checkpointed_as_its_rollouts_resumes_identically(hopper_
     straight = train(_cfg(hopper_file), tmp_path / "straight", progress=False)
     cfg = _cfg(hopper_file, model_buffer_checkpoint="replay")
     train(cfg, tmp_path / "replay", progress=False, stop_after=stop)
-    meta = _meta_only(CheckpointStore(tmp_path / "replay" / "checkpoints"))
+    meta = CheckpointStore(tmp_path / "replay" / "checkpoints").latest_meta()
     assert meta["epoch"] == stop and meta["model_buffer"]["format"] == "replay"
     saved = (tmp_path / "replay" / "checkpoints" / "steps" / str(stop) / "tree" / "_METADATA").read_text()
     assert "rollouts" in saved and "buffer" not in saved  # the record, not the rows
@@ -217,7 +210,7 @@ def test_a_record_too_short_for_the_ring_checkpoints_the_rows(hopper_file, tmp_p
     straight = train(_cfg(hopper_file), tmp_path / "straight", progress=False)
     cfg = _cfg(hopper_file, model_buffer_checkpoint="replay", replay_rollouts=2)
     train(cfg, tmp_path / "short", progress=False, stop_after=3)
-    assert _meta_only(CheckpointStore(tmp_path / "short" / "checkpoints"))["model_buffer"]["format"] == "rows"
+    assert CheckpointStore(tmp_path / "short" / "checkpoints").latest_meta()["model_buffer"]["format"] == "rows"
     resumed = train(cfg, tmp_path / "short", progress=False)
     assert log_rows(tmp_path / "short") == log_rows(tmp_path / "straight")
     assert resumed["last_k_score_per_seed"] == straight["last_k_score_per_seed"]

@@ -107,7 +107,7 @@ def make_regenerate(algo: algos.Algorithm):
 
         def body(ring, xs):
             i, rec = xs
-            key = jax.random.wrap_key_data(rec["key"]) if rec["key"].dtype == jnp.uint32 else rec["key"]
+            key = jax.random.wrap_key_data(rec["key"])  # stored as key data (_key_data)
             rows, valid = rollout(with_policy(agent, rec["policy"]), data, key)
             return ring_push(ring, rows, valid & (i >= start) & (i < record.size)), None
 
@@ -124,21 +124,20 @@ def _slots(rings: RingBuffer) -> int:
 
 def save_format(record: RingBuffer | None, buffer: RingBuffer | None) -> dict:
     """The checkpoint meta's ``model_buffer``: the format this checkpoint can use (with the record, "replay"
-    unless it is too short to rebuild every seed's ring) and the rows' fingerprint."""
+    unless it is too short to rebuild every seed's ring) and, for "replay", the rows' fingerprint."""
     if buffer is None:
         return {}
-    fmt = "rows"
-    if record is not None:
-        if replay_starts(record, _slots(buffer)) is not None:
-            fmt = "replay"
-        else:
-            log.warning(
-                "model buffer: the last %d rollouts do not rewrite every slot of the ring (%d rows); this "
-                "checkpoint holds its rows (a larger TrainConfig.replay_rollouts avoids it)",
-                _slots(record),
-                _slots(buffer),
-            )
-    return {"format": fmt, "fingerprint": np.asarray(fingerprint(buffer)).tolist()}
+    if record is None:
+        return {"format": "rows"}
+    if replay_starts(record, _slots(buffer)) is None:
+        log.warning(
+            "model buffer: the last %d rollouts do not rewrite every slot of the ring (%d rows); this "
+            "checkpoint holds its rows (a larger TrainConfig.replay_rollouts avoids it)",
+            _slots(record),
+            _slots(buffer),
+        )
+        return {"format": "rows"}
+    return {"format": "replay", "fingerprint": np.asarray(fingerprint(buffer)).tolist()}
 
 
 def regenerate(algo: algos.Algorithm, agent, record: RingBuffer, data, empty: RingBuffer, meta: dict):
