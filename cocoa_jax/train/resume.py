@@ -5,7 +5,7 @@ Step checkpoints hold ``{"states": agent [S] (without the frozen COCOA models, s
 "rollouts": the record of the last rollouts [S] (``model_buffer_checkpoint="replay"``), "snapshots": the
 last-k actors taken so far [k', S], "curve": the pending learning-curve group [g, S]}`` and a JSON meta
 (epoch, log rows, pending curve epochs, the run's cost so far, ``model_buffer``: "rows" or "replay" and
-the rows' fingerprint). The two actor buffers are saved only as far as they are filled, so a run stopped
+for replay, the rows' fingerprint). The two actor buffers are saved only as far as they are filled, so a run stopped
 between curve groups is at its smallest.
 """
 
