@@ -192,6 +192,17 @@ class MLPHeadParams(nn.Module):
         return x, kernel, bias, scale, beta
 
 
+def _fg_product(fg: nn.Module, uv: Array, t: int, d: int) -> Array:
+    """z_t = Σ_k f_{t,k} g_{t,k} of the stacked f/g MLPs ``fg`` applied to ``uv`` [2, ..., in]."""
+    out = fg(uv)
+    f = out[0].reshape(*uv.shape[1:-1], t, d)
+    g = out[1].reshape(*uv.shape[1:-1], t, d)
+    # Multiply-and-reduce, accumulated in float32 (a d-wide contraction is no matmul worth the name;
+    # this is one fused elementwise pass over f and g, also for bf16 inputs; float64 stays float64).
+    acc = jnp.promote_types(f.dtype, jnp.float32)
+    return jnp.sum(f.astype(acc) * g.astype(acc), axis=-1)
+
+
 class BilinearBlock(nn.Module):
     """z_t = Σ_k f(u)_{t,k} · g(v)_{t,k}: two MLPs in -> tr_hidden_dims -> T·d, T = tr_hidden_dims[-1].
 
@@ -208,7 +219,8 @@ class BilinearBlock(nn.Module):
     ``fused_head``: the last f/g Linear, its LayerNorm and the product run as one custom-VJP function
     (:func:`cocoa_jax.fused_bilinear.fused_bilinear_head`: LN statistics from the K-wide input, y recomputed
     in the backward), with the same parameter tree; its GEMMs run in the compute dtype. Needs ``layernorm``;
-    ValueError otherwise.
+    ValueError otherwise. ``remat_head`` (the plain path): f, g and their product under ``nn.remat``, so the
+    backward recomputes the T·d-wide tensors instead of keeping them (one more forward of f and g).
     """
 
     tr_hidden_dims: Sequence[int]
@@ -217,6 +229,7 @@ class BilinearBlock(nn.Module):
     init_scheme: str = "torch"
     dtype: Any = None
     fused_head: bool = False
+    remat_head: bool = False
 
     @nn.compact
     def __call__(self, u: Array, v: Array) -> Array:
@@ -228,13 +241,11 @@ class BilinearBlock(nn.Module):
             return self._fused(jnp.stack([u, v]), t * d)
         fg = nn.vmap(MLP, variable_axes={"params": 0}, split_rngs={"params": True}, in_axes=0, out_axes=0, axis_size=2)(
             self.tr_hidden_dims, t * d, self.layernorm, self.init_scheme, self.dtype, name="fg"
-        )(jnp.stack([u, v]))
-        f = fg[0].reshape(*u.shape[:-1], t, d)
-        g = fg[1].reshape(*v.shape[:-1], t, d)
-        # Multiply-and-reduce, accumulated in float32 (a d-wide contraction is no matmul worth the name;
-        # this is one fused elementwise pass over f and g, also for bf16 inputs; float64 stays float64).
-        acc = jnp.promote_types(f.dtype, jnp.float32)
-        return jnp.sum(f.astype(acc) * g.astype(acc), axis=-1)
+        )
+        # remat_head: the backward recomputes f and g from the block's input instead of keeping their
+        # [rows, T·d] outputs (and the LayerNorm's) from the forward; same parameter tree, same values.
+        apply = nn.remat(_fg_product, static_argnums=(2, 3)) if self.remat_head else _fg_product
+        return apply(fg, jnp.stack([u, v]), t, d)
 
     def _fused(self, uv: Array, n: int) -> Array:
         if not self.layernorm:
@@ -268,6 +279,8 @@ class NetConfig:
     compute_dtype: str = "float32"
     # cocoa only: fuse the last f/g layer, its LayerNorm and the product (fused_bilinear.py); needs tr_layernorm
     fused_head: bool = False
+    # cocoa only, unfused: recompute f/g's T·d-wide outputs in the backward instead of storing them (memory)
+    remat_head: bool = False
 
     def __post_init__(self):
         if self.init not in INITS:
@@ -281,6 +294,8 @@ class NetConfig:
             )
         if self.fused_head and not self.tr_layernorm:
             raise ValueError("NetConfig.fused_head=True needs tr_layernorm=True (it fuses the LayerNorm)")
+        if self.fused_head and self.remat_head:
+            raise ValueError("NetConfig.remat_head=True is for the unfused head (fused_head keeps no wide tensor)")
 
 
 CPU_BF16_XLA_FLAG = "--xla_cpu_experimental_ynn_fusion_type="
@@ -368,9 +383,10 @@ class Trunk(nn.Module):
         if anchor.shape[-1] != obs.shape[-1]:
             raise ValueError(f"anchor feature size {anchor.shape[-1]} != obs feature size {obs.shape[-1]}")
         delta = obs - anchor
-        z = BilinearBlock(c.tr_hidden_dims, c.embedding_dim, c.tr_layernorm, c.init, dt, c.fused_head, name="bilinear")(
-            _cat(delta, action), _cat(jnp.broadcast_to(anchor, delta.shape), action)
+        block = BilinearBlock(
+            c.tr_hidden_dims, c.embedding_dim, c.tr_layernorm, c.init, dt, c.fused_head, c.remat_head, name="bilinear"
         )
+        z = block(_cat(delta, action), _cat(jnp.broadcast_to(anchor, delta.shape), action))
         return MLP(c.hidden_dims, None, c.layernorm, c.init, dt, name="mlp")(z).astype(jnp.float32)
 
 

@@ -78,6 +78,17 @@ flags.DEFINE_bool(
     "+COCOA: the bilinear block's last f/g layer, LayerNorm and product as one custom-VJP function "
     "(NetConfig.fused_head; its GEMMs in --compute_dtype)",
 )
+flags.DEFINE_bool(
+    "remat_head",
+    False,
+    "+COCOA, unfused head: f/g's wide outputs recomputed in the backward (NetConfig.remat_head)",
+)
+flags.DEFINE_bool(
+    "compile_only",
+    False,
+    "compile each program and report its FLOPs and memory (XLA's memory analysis) without running it, "
+    "e.g. full-size CQL+COCOA on a CPU",
+)
 flags.DEFINE_integer("unroll", 1, "lax.scan unroll factor of the update loop (fewer loop iterations per update)")
 flags.DEFINE_integer("repeats", 3, "timed runs per config (best is reported)")
 flags.DEFINE_bool("tiny", False, "tiny networks and dynamics (CPU smoke run)")
@@ -211,6 +222,23 @@ def _time_rollout(alg, states, data, seed_keys) -> dict:
     return {"rollout_compile_s": compile_s, "rollout_s": min(times)}
 
 
+def _compiled_row(name, variant, num_seeds, cocoa, compile_s, flops, mem) -> dict:
+    """--compile_only: what the compiled program needs, not how fast it runs."""
+    return {
+        "algo": name,
+        "variant": variant,
+        "seeds": num_seeds,
+        "compile_only": True,
+        "compute_dtype": FLAGS.compute_dtype,
+        "fused_head": FLAGS.fused_head and cocoa,
+        "remat_head": FLAGS.remat_head and cocoa,
+        "compile_s": compile_s,
+        "gflop_per_update_all_seeds": None if flops is None else flops / 1e9,
+        "program_temp_mb": None if mem is None else mem.temp_size_in_bytes / 2**20,
+        "program_arg_mb": None if mem is None else mem.argument_size_in_bytes / 2**20,
+    }
+
+
 # --------------------------------------------------------------------------------------------------
 # One configuration
 # --------------------------------------------------------------------------------------------------
@@ -223,6 +251,8 @@ def bench_one(name: str, variant: str, num_seeds: int) -> dict:
     config = _config(name, cocoa, FLAGS.tiny, FLAGS.horizon, FLAGS.compute_dtype)
     if FLAGS.fused_head and cocoa:
         config = config.with_fused_head(True)
+    if FLAGS.remat_head and cocoa:
+        config = config.with_remat_head(True)
     root = jax.random.PRNGKey(0)
     seed_keys = jax.random.split(root, num_seeds)
     data = _dataset(jax.random.fold_in(root, 1), FLAGS.dataset_size, obs_dim, act_dim)
@@ -261,6 +291,8 @@ def bench_one(name: str, variant: str, num_seeds: int) -> dict:
         compiled = run.lower(states, data, anchors, run_keys).compile()
         compile_s = time.perf_counter() - t0
         mem = compiled.memory_analysis()
+        if FLAGS.compile_only:
+            return _compiled_row(name, variant, num_seeds, cocoa, compile_s, flops_per_update, mem)
 
         states, m = compiled(states, data, anchors, run_keys)  # warm-up (first execution)
         jax.block_until_ready((states, m))
@@ -290,6 +322,7 @@ def bench_one(name: str, variant: str, num_seeds: int) -> dict:
         "precision": FLAGS.precision,
         "compute_dtype": FLAGS.compute_dtype,
         "fused_head": FLAGS.fused_head and cocoa,
+        "remat_head": FLAGS.remat_head and cocoa,
         "unroll": FLAGS.unroll,
         "anchor_mode": FLAGS.anchor_mode if cocoa else None,
         "horizon": FLAGS.horizon if cocoa else None,
@@ -347,6 +380,12 @@ def print_table(rows):
         if "error" in r:
             print(f"{r['algo']:5} {r['variant']:7} {r['seeds']:>3} FAILED: {r['error'][:120]}")
             continue
+        if r.get("compile_only"):
+            print(
+                f"{r['algo']:5} {r['variant']:7} {r['seeds']:>3} {r['compile_s']:>9.2f} {'-':>8} {'-':>10} {'-':>10} "
+                f"{_fmt(r['gflop_per_update_all_seeds'], '>9.3f')} {'-':>8} {_fmt(r['program_temp_mb'], '>8.1f')}"
+            )
+            continue
         peak = None if r["peak_bytes_in_use_so_far"] is None else r["peak_bytes_in_use_so_far"] / 2**20
         print(
             f"{r['algo']:5} {r['variant']:7} {r['seeds']:>3} {r['compile_s']:>9.2f} {r['run_s']:>8.3f} "
@@ -384,11 +423,8 @@ def main(argv):
                     continue
                 rows.append(row)
                 _write(rows, dev)  # after every row: a run stopped at its time limit keeps what it measured
-                print(
-                    f"  done {name} {variant} S={s}: {row['updates_per_s_total']:.1f} upd/s total, "
-                    f"compile {row['compile_s']:.1f}s",
-                    flush=True,
-                )
+                speed = "" if row.get("compile_only") else f"{row['updates_per_s_total']:.1f} upd/s total, "
+                print(f"  done {name} {variant} S={s}: {speed}compile {row['compile_s']:.1f}s", flush=True)
     print()
     print_table(rows)
     if _write(rows, dev):
@@ -417,6 +453,8 @@ def _write(rows, dev) -> bool:
                 "precision",
                 "compute_dtype",
                 "fused_head",
+                "remat_head",
+                "compile_only",
                 "unroll",
                 "repeats",
                 "tiny",

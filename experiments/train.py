@@ -64,6 +64,12 @@ flags.DEFINE_bool(
     "+COCOA: the bilinear block's last f/g layer, LayerNorm and product as one custom-VJP function "
     "(NetConfig.fused_head: no [rows, 8192] tensor kept for the backward)",
 )
+flags.DEFINE_bool(
+    "remat_head",
+    False,
+    "+COCOA, unfused head: recompute f/g's [rows, 8192] outputs in the backward instead of storing them "
+    "(NetConfig.remat_head: less memory, one more forward of f and g)",
+)
 flags.DEFINE_enum(
     "model_buffer_checkpoint",
     "rows",
@@ -205,6 +211,7 @@ def build_config():
         algo_overrides=tuple(sorted(overrides.items())),
         compute_dtype=FLAGS.compute_dtype,
         fused_head=FLAGS.fused_head,
+        remat_head=FLAGS.remat_head,
         cocoa_pipeline=CocoaPipelineConfig(dynamics_max_epochs=FLAGS.dynamics_max_epochs),
         cocoa_models_from=FLAGS.cocoa_models_from,
         normalize_states=FLAGS.normalize_states,

@@ -56,8 +56,20 @@ flags.DEFINE_enum(
     "closest to a third of the expert's return (version 1)",
 )
 flags.DEFINE_integer("medium_candidates", 6, "d4rl_target: checkpoints nearest the target scored in full")
-flags.DEFINE_integer("medium_min_episodes", 100, "d4rl_target: least sampled-action episodes per candidate")
-flags.DEFINE_float("medium_max_se", 1.0, "d4rl_target: more episodes until the standard error (points) is below")
+flags.DEFINE_integer(
+    "medium_min_episodes", 100, "d4rl_target (medium and expert): least sampled-action episodes per candidate"
+)
+flags.DEFINE_float(
+    "medium_max_se", 1.0, "d4rl_target (medium and expert): more episodes until the standard error (points) is below"
+)
+flags.DEFINE_enum(
+    "expert_rule",
+    "final",
+    ["final", "d4rl_target"],
+    "expert checkpoint: the final one (D4RL's 'trained to completion'), or the one matching D4RL v2's expert "
+    "statistics (return ±3 points, episode length ±20 %)",
+)
+flags.DEFINE_integer("expert_candidates", 6, "expert_rule=d4rl_target: checkpoints nearest the target scored in full")
 flags.DEFINE_bool("keep_expert", False, "ship only medium and its replay sequence; keep the shipped expert")
 flags.DEFINE_integer("medium_checkpoint", None, "ship this checkpoint as the medium (skips the medium rule)")
 flags.DEFINE_enum(
@@ -70,7 +82,7 @@ flags.DEFINE_bool(
     "reuse_evals", False, "keep the run's cpu_eval.json from an earlier --ship; screen only checkpoints it lacks"
 )
 flags.DEFINE_integer("replay_sequence", 8, "checkpoints shipped for medium-replay regeneration")
-flags.DEFINE_integer("expert_checkpoint", None, "ship this checkpoint as the expert (default: the final one)")
+flags.DEFINE_integer("expert_checkpoint", None, "ship this checkpoint as the expert (default: --expert_rule's)")
 flags.DEFINE_string("policy_dir", None, "where to ship (default cocoa_jax/behavior/policies)")
 
 
@@ -126,6 +138,12 @@ def main(_):
                 max_standard_error=FLAGS.medium_max_se,
             ),
             keep_expert=FLAGS.keep_expert,
+            expert_rule=FLAGS.expert_rule,
+            expert_target_rule=target_select.TargetRule(
+                candidates=FLAGS.expert_candidates,
+                min_episodes=FLAGS.medium_min_episodes,
+                max_standard_error=FLAGS.medium_max_se,
+            ),
             replay_points=FLAGS.replay_points,
             medium_checkpoint=FLAGS.medium_checkpoint,
             reuse_evals=FLAGS.reuse_evals,

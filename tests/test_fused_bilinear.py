@@ -6,6 +6,7 @@ import functools
 
 import flax.linen as nn
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -239,3 +240,40 @@ def test_bf16_head_gemms_take_bf16_operands_and_match_float64():
     (err_z, err_g), (plain_z, plain_g) = errors["fused"], errors["plain"]
     assert err_z < 2e-2 and err_g < 2e-2, errors
     assert err_z <= 1.5 * plain_z and err_g <= 1.5 * plain_g, errors
+
+
+def test_remat_head_same_values_and_no_row_by_n_residual():
+    """remat_head: one parameter tree, the same outputs and gradients, and the backward keeps no
+    [rows, T·d] tensor of f or g (it recomputes them)."""
+    kw = dict(cocoa=True, hidden_dims=(16,), tr_hidden_dims=(8, 6), embedding_dim=5)  # N = 30, rows 9
+    plain, remat = (make_critic(NetConfig(**kw, remat_head=f), num_critics=2) for f in (False, True))
+    ks = jax.random.split(jax.random.key(9), 4)
+    obs, anchor, act = (
+        jax.random.normal(ks[0], (9, 4)),
+        jax.random.normal(ks[1], (9, 4)),
+        jax.random.normal(ks[2], (9, 3)),
+    )
+    p_plain, p_remat = plain.init(ks[3], obs, act, anchor), remat.init(ks[3], obs, act, anchor)
+    assert jax.tree.structure(p_plain) == jax.tree.structure(p_remat)
+    for x, y in zip(jax.tree.leaves(p_plain), jax.tree.leaves(p_remat), strict=True):
+        np.testing.assert_array_equal(x, y)
+    params = _perturbed(p_plain, jax.random.key(10), jnp.float32)
+    np.testing.assert_array_equal(remat.apply(params, obs, act, anchor), plain.apply(params, obs, act, anchor))
+
+    def loss(net):
+        return lambda p: jnp.sum(jnp.sin(net.apply(p, obs, act, anchor)))
+
+    np.testing.assert_allclose(
+        jax.flatten_util.ravel_pytree(jax.grad(loss(remat))(params))[0],
+        jax.flatten_util.ravel_pytree(jax.grad(loss(plain))(params))[0],
+        rtol=1e-6,
+        atol=1e-7,
+    )
+
+    def wide(net):
+        return [s for s in _residual_shapes(lambda p: net.apply(p, obs, act, anchor), params) if 30 in s and 9 in s]
+
+    assert wide(plain), "the check must see the plain path's [rows, N] residuals"
+    assert not wide(remat), wide(remat)
+    with pytest.raises(ValueError, match="remat_head"):
+        NetConfig(cocoa=True, fused_head=True, remat_head=True)

@@ -1,5 +1,6 @@
-"""The medium rule that targets D4RL v2's statistics: its checks by hand, its preferences, its advice when
-nothing is in band, its episode count, and shipping a medium beside a kept expert."""
+"""The medium and expert rules that target D4RL v2's statistics: their checks by hand, their preferences,
+their advice when nothing is in band, the episode count, and shipping a medium beside a kept expert or an
+expert picked by the rule."""
 
 import json
 import math
@@ -12,7 +13,7 @@ import pytest
 from cocoa_jax import networks
 from cocoa_jax.behavior import policy_io, sac, select, target_select
 from cocoa_jax.behavior.returns import numpy_policy_episodes
-from cocoa_jax.behavior.target_select import NoCheckpointInBand, TargetRule, judge, pick_medium_by_target
+from cocoa_jax.behavior.target_select import NoCheckpointInBand, TargetRule, judge, pick_by_target
 from cocoa_jax.data import normalized_score
 from tests.helpers import fake_sac_run
 
@@ -50,7 +51,7 @@ def test_judge_by_hand():
     assert not (bad["return_ok"] or bad["length_ok"] or bad["replay_ok"] or bad["deterministic_ok"])
 
 
-def _pick(scores: dict[int, dict], steps: list[int], candidates: int = 6):
+def _pick(scores: dict[int, dict], steps: list[int], candidates: int = 6, kind: str = "medium"):
     screen = [{"checkpoint": i, "return_mean": scores[i]["return_mean"]} for i in range(len(steps))]
     paths = [str(i) for i in range(len(steps))]
     seen = []
@@ -59,8 +60,8 @@ def _pick(scores: dict[int, dict], steps: list[int], candidates: int = 6):
         seen.append(int(path))
         return scores[int(path)]
 
-    choice, table = pick_medium_by_target(
-        "hopper", screen, paths, steps, TargetRule(candidates=candidates), score_fn=fake
+    choice, table = pick_by_target(
+        "hopper", screen, paths, steps, TargetRule(candidates=candidates), score_fn=fake, kind=kind
     )
     return choice, table, seen
 
@@ -90,6 +91,61 @@ def test_no_checkpoint_in_band_says_what_to_do():
     too_short = {0: _score(44.0, length=200.0), 1: _score(45.0, length=600.0), 2: _score(80.0), 3: _score(90.0)}
     with pytest.raises(NoCheckpointInBand, match="length 200"):
         _pick(too_short, steps)
+
+
+def test_expert_rule_by_hand():
+    """hopper-expert-v2: 3511.4 raw = 108.51 normalised, mean length 973.2; no replay or BC-signature check."""
+    assert normalized_score("hopper", 3511.4) == pytest.approx(108.51, abs=0.01)
+    ok = judge(_score(110.0, length=980.0, det_gap=-50.0), "hopper", env_steps=0, kind="expert")
+    assert set(ok) == {"gap", "return_ok", "length_ok"} and ok["return_ok"] and ok["length_ok"]
+    assert ok["gap"] == pytest.approx(110.0 - 108.51, abs=0.01)
+    far = judge(_score(111.6, length=770.0), "hopper", env_steps=0, kind="expert")  # +3.09 points; −20.9 %
+    assert not (far["return_ok"] or far["length_ok"])
+    steps = [100_000, 200_000, 300_000, 400_000]
+    # the 3 nearest 108.5 by the screen: 1, 2, 3; 2 falls short in length, 3 is 3.5 over: 1 wins, its
+    # deterministic return far below its sampled one notwithstanding
+    scores = {
+        0: _score(40.0),
+        1: _score(106.0, length=990.0, det_gap=-50.0),
+        2: _score(107.0, length=700.0),
+        3: _score(112.0, length=990.0),
+    }
+    choice, table, seen = _pick(scores, steps, candidates=3, kind="expert")
+    assert choice == 1 and sorted(seen) == [1, 2, 3] and "replay_ok" not in table[0]
+    below = {0: _score(50.0, length=990.0), 1: _score(90.0, length=990.0), 2: _score(100.0, length=990.0)}
+    with pytest.raises(NoCheckpointInBand, match="no expert candidate.*train longer"):
+        _pick(below, steps[:3], kind="expert")
+    with pytest.raises(ValueError, match="kind='replay'"):
+        _pick(scores, steps, kind="replay")
+
+
+def test_ship_an_expert_picked_by_the_rule(tmp_path, monkeypatch):
+    """expert_rule=d4rl_target: the expert is the in-band checkpoint (the run treated as stopped there), the
+    medium is picked among the checkpoints up to it, and each rule keeps its scores in its own file."""
+    run, norms = tmp_path / "run", [2.0, 44.0, 80.0, 107.0, 115.0, 60.0]
+    fake = fake_sac_run(run, [_raw(n) for n in norms], lambda i: 100_000 * (i + 1), lambda i: [10_000] + [100_000] * i)
+    monkeypatch.setattr(select, "evaluate_checkpoints", lambda *a, **k: fake)
+    full = {i: _score(n, length=990.0 if n > 100 else 457.0) for i, n in enumerate(norms)}
+    monkeypatch.setattr(
+        target_select, "score_policy", lambda env, path, rule, workers: full[int(path.split("ckpt_")[1][:4])]
+    )
+    root, two = tmp_path / "policies", TargetRule(candidates=2)
+    with pytest.raises(ValueError, match="keep_expert ships no expert"):
+        select.select_and_ship(run, "hopper", policy_dir=root, keep_expert=True, expert_rule="d4rl_target")
+    out = select.select_and_ship(
+        run, "hopper", policy_dir=root, replay_sequence=2, expert_rule="d4rl_target", expert_target_rule=two
+    )
+    assert out["expert"]["checkpoint_index"] == 3 and out["medium"]["checkpoint_index"] == 1
+    assert out["expert"]["eval_return_mean"] == full[3]["return_mean"] and out["expert"]["eval_episodes"] == 120
+    assert "expert: checkpoint 3" in out["expert"]["notes"] and "expert rule d4rl_target" in out["expert"]["notes"]
+    assert [r["checkpoint"] for r in out["expert_candidates"]] == [3, 4]
+    assert [r["checkpoint"] for r in json.loads((run / "expert_selection.json").read_text())] == [3, 4]
+    assert [r["checkpoint"] for r in json.loads((run / "medium_selection.json").read_text())] == [0, 1, 2, 3]
+    full[3] = _score(100.0, length=990.0)  # now every candidate misses the band (a fresh run directory)
+    (run / "expert_selection.json").unlink()
+    with pytest.raises(NoCheckpointInBand, match="no expert candidate"):
+        select.select_and_ship(run, "hopper", policy_dir=root, expert_rule="d4rl_target", expert_target_rule=two)
+    assert len(json.loads((run / "expert_selection.json").read_text())) == 2  # kept for the next call
 
 
 def _policy_file(tmp_path, seed: int = 0) -> str:
@@ -174,7 +230,7 @@ def test_buffer_preview_ranks_after_the_replay_size():
     bad = {"buffer_episodes": 5000, "buffer_return_mean": _raw(5.0)}
     screen = [{"checkpoint": i, "return_mean": scores[i]["return_mean"]} for i in range(2)]
     fake = lambda env, path, rule, workers: scores[int(path)]  # noqa: E731
-    pick = lambda buffers: pick_medium_by_target(  # noqa: E731
+    pick = lambda buffers: pick_by_target(  # noqa: E731
         "hopper", screen, ["0", "1"], steps, TargetRule(), score_fn=fake, buffers=buffers
     )[0]
     assert pick([bad, good]) == 1 and pick([good, bad]) == 0  # without it: the nearer, checkpoint 1
@@ -211,7 +267,8 @@ def test_an_extended_run_screens_and_scores_only_what_is_new(tmp_path, monkeypat
     json.dump(fake[:4], (run / "cpu_eval.json").open("w"))
     stem = run / "checkpoints" / "ckpt_0003.npz"
     np.savez(stem, **{k: v + 1.0 for k, v in np.load(stem).items()})
-    screened.clear(), scored.clear()
+    screened.clear()
+    scored.clear()
     out = select.select_and_ship(run, "hopper", policy_dir=root, target_rule=TargetRule(candidates=4), reuse_evals=True)
     assert screened == [[4]] and sorted(scored) == [3, 4]  # 1 and 2 kept their scores
     assert out["medium"]["checkpoint_index"] == 4

@@ -103,6 +103,13 @@ class AlgoConfig:
             return self
         return dataclasses.replace(self, net=dataclasses.replace(net, fused_head=fused_head))
 
+    def with_remat_head(self, remat_head: bool) -> AlgoConfig:
+        """This config with ``NetConfig.remat_head`` set (a no-op for networks without a bilinear block)."""
+        net = self.net_config()
+        if net.remat_head == remat_head:
+            return self
+        return dataclasses.replace(self, net=dataclasses.replace(net, remat_head=remat_head))
+
 
 # --------------------------------------------------------------------------------------------------
 # The per-epoch cosine LR (train states and the SGD step: cocoa_jax.optim)

@@ -3,8 +3,11 @@ D4RL wiki as quoted in ``Farama-Foundation/D4RL`` issue #119).
 
 * Every checkpoint is evaluated in gymnasium's C MuJoCo (the simulator the datasets are collected in),
   with sampled actions (the collection policy) and with the mean action.
-* expert = the final checkpoint (default; D4RL's "trained to completion"), or with ``expert_checkpoint``
-  an earlier one, i.e. the run treated as stopped there (recorded in the card).
+* expert, ``expert_rule="final"`` (default): the final checkpoint (D4RL's "trained to completion"), or with
+  ``expert_checkpoint`` an earlier one, i.e. the run treated as stopped there (recorded in the card).
+  ``"d4rl_target"``: the checkpoint whose data would match D4RL v2's expert statistics (return within ±3
+  points, episode length within 20 %), scored as the medium candidates are; for a run whose late
+  policies sit above D4RL's expert data (walker2d) or swing between checkpoints.
 * medium, ``medium_rule="d4rl_target"`` (default, generator version 2): the checkpoint whose data would
   match D4RL v2's medium statistics (:mod:`cocoa_jax.behavior.target_select`). ``"third_of_expert"``
   (version 1): the checkpoint up to the expert whose stochastic return is closest to one third of the
@@ -29,10 +32,11 @@ import numpy as np
 from cocoa_jax.behavior import policy_io
 from cocoa_jax.behavior.returns import numpy_policy_returns
 from cocoa_jax.behavior.sac import read_log
-from cocoa_jax.behavior.target_select import NoCheckpointInBand, TargetRule, buffer_prediction, pick_medium_by_target
+from cocoa_jax.behavior.target_select import NoCheckpointInBand, TargetRule, buffer_prediction, pick_by_target
 from cocoa_jax.data.tasks import normalized_score
 
 MEDIUM_RULES = ("d4rl_target", "third_of_expert")
+EXPERT_RULES = ("final", "d4rl_target")
 
 
 def _eval_one(args):
@@ -120,49 +124,81 @@ def _choose_medium(run_dir, env, evals, log, expert, medium_rule, target_rule, w
     """``(medium, scored)``: the medium checkpoint by ``medium_rule`` (or ``fixed``, with the full scores a
     previous selection left in ``medium_selection.json``); under d4rl_target, its full score replaces its
     screen in ``evals`` (what the card records) and every candidate's goes to ``medium_selection.json``."""
-    selection = run_dir / "medium_selection.json"
+    if fixed is None and medium_rule == "third_of_expert":
+        return pick_medium(np.array([e["return_mean"] for e in evals]), expert), []
+    lines = [log[k] for k in sorted(log)]
+    candidates = evals[: expert + 1]
+    extra = dict(buffers=[buffer_prediction(lines, e["checkpoint"]) for e in candidates])
+    return _choose_by_target(run_dir, env, evals, log, candidates, "medium", target_rule, workers, fixed, extra)
+
+
+def _choose_by_target(run_dir, env, evals, log, candidates, kind, target_rule, workers, fixed, extra=None):
+    """``(index, scored)`` by :func:`pick_by_target` for ``kind`` among ``candidates`` (or ``fixed``), with
+    every candidate's full score kept in ``<kind>_selection.json`` and the chosen one's in ``evals``."""
+    selection = run_dir / f"{kind}_selection.json"
     before = json.loads(selection.read_text()) if selection.is_file() else []
     if fixed is not None:
-        medium, scored = fixed, before
-    elif medium_rule == "third_of_expert":
-        return pick_medium(np.array([e["return_mean"] for e in evals]), expert), []
+        index, scored = fixed, before
     else:
-        paths = [f"{_checkpoint(run_dir, e['checkpoint'])}.npz" for e in evals[: expert + 1]]
-        rows = [int(sum(log[e["checkpoint"]]["buffer_histogram"])) for e in evals[: expert + 1]]
-        lines = [log[k] for k in sorted(log)]
-        buffers = [buffer_prediction(lines, e["checkpoint"]) for e in evals[: expert + 1]]
+        paths = [f"{_checkpoint(run_dir, e['checkpoint'])}.npz" for e in candidates]
+        rows = [int(sum(log[e["checkpoint"]]["buffer_histogram"])) for e in candidates]
+        rule, workers = target_rule or TargetRule(), workers or multiprocessing.cpu_count()
         try:
-            medium, scored = pick_medium_by_target(
-                env,
-                evals[: expert + 1],
-                paths,
-                rows,
-                target_rule or TargetRule(),
-                workers or multiprocessing.cpu_count(),
-                buffers=buffers,
-                known=before,
+            index, scored = pick_by_target(
+                env, candidates, paths, rows, rule, workers, known=before, kind=kind, **(extra or {})
             )
         except NoCheckpointInBand as e:
             _keep_scores(selection, before, e.table)  # the scores that took the time are kept
             raise
         _keep_scores(selection, before, scored)
-    chosen = next((r for r in scored if r["checkpoint"] == medium), None)
-    if chosen is None:
-        return medium, scored
-    evals[medium] = {
-        **evals[medium],
-        **{k: chosen[k] for k in ("return_mean", "return_std", "episodes")},
-        "deterministic_mean": chosen["deterministic_return_mean"],
-    }
-    return medium, scored
+    chosen = next((r for r in scored if r["checkpoint"] == index), None)
+    if chosen is not None:
+        evals[index] = {
+            **evals[index],
+            **{k: chosen[k] for k in ("return_mean", "return_std", "episodes")},
+            "deterministic_mean": chosen["deterministic_return_mean"],
+        }
+    return index, scored
 
 
 def _keep_scores(path: pathlib.Path, before: list[dict], table: list[dict]) -> None:
-    """``medium_selection.json``: this call's table, then earlier rows of checkpoints it did not score (a
+    """``<kind>_selection.json``: this call's table, then earlier rows of checkpoints it did not score (a
     later call with more candidates or a longer run reuses them)."""
     new = {r["checkpoint"] for r in table}
     rows = sorted(table + [r for r in before if r["checkpoint"] not in new], key=lambda r: r["checkpoint"])
     path.write_text(json.dumps(rows, indent=1))
+
+
+def _screen(run_dir: pathlib.Path, env: str, episodes: int, workers: int | None, reuse: bool) -> list[dict]:
+    """Every checkpoint's screen, written to ``cpu_eval.json`` (``reuse``: keep that file's and screen the rest)."""
+    saved = run_dir / "cpu_eval.json"
+    evals = json.loads(saved.read_text()) if reuse and saved.is_file() else []
+    evals += evaluate_checkpoints(
+        run_dir, env, episodes, workers=workers, skip=frozenset(e["checkpoint"] for e in evals)
+    )
+    evals.sort(key=lambda e: e["checkpoint"])
+    saved.write_text(json.dumps(evals, indent=1))
+    return evals
+
+
+def _ship_checkpoint(run_dir, env, index, name, scores, root, episodes, notes) -> dict:
+    """Write checkpoint ``index`` as policy ``name`` with its card (``scores``: its evaluation) into ``root``."""
+    src = _checkpoint(run_dir, index)
+    policy = policy_io.NumpyPolicy(dict(np.load(f"{src}.npz")))
+    base = policy_io.PolicyCard.from_json(pathlib.Path(f"{src}.json").read_text())
+    card = dataclasses.replace(
+        base,
+        name=name,
+        generator_version=policy_io.GENERATOR_VERSION,  # the version it ships in, not the run's
+        eval_return_mean=scores["return_mean"],
+        eval_return_std=scores["return_std"],
+        eval_episodes=int(scores.get("episodes", episodes)),
+        normalized_score=float(normalized_score(env, scores["return_mean"])),
+        deterministic_return_mean=scores["deterministic_mean"],
+        notes=f"SAC run {run_dir.name}; checkpoint {index} {notes}",
+    )
+    policy_io.save_policy(policy, card, root)
+    return json.loads(card.to_json())
 
 
 def select_and_ship(
@@ -178,32 +214,38 @@ def select_and_ship(
     medium_rule: str = "d4rl_target",
     target_rule: TargetRule | None = None,
     keep_expert: bool = False,
+    expert_rule: str = "final",
+    expert_target_rule: TargetRule | None = None,
     replay_points: str = "midpoints",
     medium_checkpoint: int | None = None,
     reuse_evals: bool = False,
 ) -> dict:
     """Evaluate, pick expert/medium/replay sequence and write them with cards into ``policy_dir``.
 
-    ``expert_checkpoint``: ship this checkpoint as the expert instead of the final one (a run whose
-    last policies fall, e.g. walker2d past 1.9M steps; see DATASETS.md). ``medium_checkpoint``: ship this
-    one as the medium, e.g. a selection made before, whose full scores ``medium_selection.json`` keeps.
+    ``expert_checkpoint``: ship this checkpoint as the expert instead of the one ``expert_rule`` picks (a
+    run whose last policies fall, e.g. walker2d past 1.9M steps; see DATASETS.md). ``expert_target_rule``:
+    how ``expert_rule="d4rl_target"`` scores its candidates (default: ``TargetRule()``).
+    ``medium_checkpoint``: ship this one as the medium, e.g. a selection made before, whose full scores
+    ``medium_selection.json`` keeps.
     ``reuse_evals``: keep the screen a previous call wrote to ``cpu_eval.json`` and screen only the
     checkpoints it lacks (a run extended since)."""
     if medium_rule not in MEDIUM_RULES:
         raise ValueError(f"medium_rule={medium_rule!r}: expected one of {MEDIUM_RULES}")
+    if expert_rule not in EXPERT_RULES:
+        raise ValueError(f"expert_rule={expert_rule!r}: expected one of {EXPERT_RULES}")
+    if keep_expert and expert_rule != "final":
+        raise ValueError(f"keep_expert ships no expert: expert_rule={expert_rule!r} has nothing to choose")
     run_dir = pathlib.Path(run_dir)
     log = {line["checkpoint"]: line for line in read_log(run_dir)}
-    saved = run_dir / "cpu_eval.json"
-    evals = json.loads(saved.read_text()) if reuse_evals and saved.is_file() else []
-    evals += evaluate_checkpoints(
-        run_dir, env, episodes, workers=workers, skip=frozenset(e["checkpoint"] for e in evals)
-    )
-    evals.sort(key=lambda e: e["checkpoint"])
-    saved.write_text(json.dumps(evals, indent=1))
+    evals = _screen(run_dir, env, episodes, workers, reuse_evals)
     final = len(evals) - 1
     if expert_checkpoint is not None and not 0 <= expert_checkpoint <= final:
         raise ValueError(f"expert_checkpoint={expert_checkpoint}: {run_dir}/checkpoints holds 0..{final}")
-    expert = final if expert_checkpoint is None else expert_checkpoint
+    expert, expert_scored = final if expert_checkpoint is None else expert_checkpoint, []
+    if expert_rule == "d4rl_target":
+        expert, expert_scored = _choose_by_target(
+            run_dir, env, evals, log, evals, "expert", expert_target_rule, workers, expert_checkpoint
+        )
     if medium_checkpoint is not None and not 0 <= medium_checkpoint <= expert:
         raise ValueError(f"medium_checkpoint={medium_checkpoint}: expected 0..{expert} (up to the expert)")
     medium, scored = _choose_medium(
@@ -223,25 +265,10 @@ def select_and_ship(
         "" if expert == final or keep_expert else f" (expert: checkpoint {expert}, the run treated as stopped there)"
     )
 
+    notes = f"{stop_note}; medium rule {medium_rule}; expert rule {expert_rule}; evaluated in gymnasium C MuJoCo"
+
     def ship(index: int, name: str) -> dict:
-        src = _checkpoint(run_dir, index)
-        policy = policy_io.NumpyPolicy(dict(np.load(f"{src}.npz")))
-        base = policy_io.PolicyCard.from_json(pathlib.Path(f"{src}.json").read_text())
-        e = evals[index]
-        card = dataclasses.replace(
-            base,
-            name=name,
-            generator_version=policy_io.GENERATOR_VERSION,  # the version it ships in, not the run's
-            eval_return_mean=e["return_mean"],
-            eval_return_std=e["return_std"],
-            eval_episodes=int(e.get("episodes", episodes)),
-            normalized_score=float(normalized_score(env, e["return_mean"])),
-            deterministic_return_mean=e["deterministic_mean"],
-            notes=f"SAC run {run_dir.name}; checkpoint {index} of {final}{stop_note}"
-            f"; medium rule {medium_rule}; evaluated in gymnasium C MuJoCo",
-        )
-        policy_io.save_policy(policy, card, root)
-        return json.loads(card.to_json())
+        return _ship_checkpoint(run_dir, env, index, name, evals[index], root, episodes, f"of {final}{notes}")
 
     cards = {"medium": ship(medium, "medium"), "expert": kept if kept is not None else ship(expert, "expert")}
     for n, s in enumerate(shipped):
@@ -261,6 +288,7 @@ def select_and_ship(
         "expert": cards["expert"],
         "medium": cards["medium"],
         "medium_candidates": scored,
+        "expert_candidates": expert_scored,
         "replay": manifest,
         "shipped_bytes": total,
         "within_limit": total < policy_io.MAX_SHIPPED_BYTES,

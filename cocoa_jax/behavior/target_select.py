@@ -1,4 +1,4 @@
-"""Pick the medium checkpoint of a SAC run so that the medium datasets reproduce D4RL v2's statistics.
+"""Pick the medium (or expert) checkpoint of a SAC run so that its datasets reproduce D4RL v2's statistics.
 
 D4RL describes its medium policy as stopped early at "about a third of the expert"; its files say
 otherwise (medium raw return / expert raw return: halfcheetah 0.45, hopper 0.40, walker2d 0.58), and no
@@ -14,6 +14,9 @@ finer rule was published. This rule targets the files themselves, from :mod:`coc
    within 20 % of D4RL's medium-replay size, then one whose training log previews D4RL's medium-replay
    episode count and return (:func:`buffer_prediction`), then a deterministic return at least the sampled
    one (D4RL's signature: a deterministic BC beats its medium data), then the mean nearest the target.
+
+The expert rule (``kind="expert"``) is the same with D4RL's expert statistics: in band by return and
+episode length, then the mean nearest the target (a replay buffer and D4RL's BC signature are medium facts).
 
 No candidate in band raises :class:`NoCheckpointInBand`, which says whether denser checkpoints (the
 curve crosses the band between two saved ones) or another run is needed. A candidate scored before (the
@@ -51,8 +54,11 @@ class TargetRule:
     seed: int = 2000  # evaluation noise; the screen uses another stream
 
 
+KINDS = ("medium", "expert")
+
+
 class NoCheckpointInBand(RuntimeError):
-    """No scored checkpoint meets the medium target; ``table`` holds every candidate's scores."""
+    """No scored checkpoint meets the target; ``table`` holds every candidate's scores."""
 
     def __init__(self, message: str, table: list[dict]):
         super().__init__(message)
@@ -126,14 +132,19 @@ def _episodes_needed(returns: np.ndarray, env: str, rule: TargetRule) -> int:
     return max(rule.min_episodes, math.ceil((sd / rule.max_standard_error) ** 2) + 1)
 
 
-def judge(score: dict, env: str, env_steps: int) -> dict:
-    """The target checks of one scored checkpoint (``env_steps``: its replay buffer's size)."""
-    medium, replay = get_target(f"{env}-medium-v2"), get_target(f"{env}-medium-replay-v2")
+def judge(score: dict, env: str, env_steps: int, kind: str = "medium") -> dict:
+    """The target checks of one scored checkpoint (``env_steps``: its replay buffer's size; medium only)."""
+    target = get_target(f"{env}-{kind}-v2")
     # the dataset report's own checks (data.d4rl_targets), so a chosen checkpoint is judged as its data will be
-    return {
-        "gap": score["normalized_mean"] - medium.normalized_mean,
-        "return_ok": within_absolute(score["normalized_mean"], medium.normalized_mean, medium.return_tolerance),
-        "length_ok": within_relative(score["mean_episode_length"], medium.mean_episode_length, RELATIVE_TOLERANCE),
+    checks = {
+        "gap": score["normalized_mean"] - target.normalized_mean,
+        "return_ok": within_absolute(score["normalized_mean"], target.normalized_mean, target.return_tolerance),
+        "length_ok": within_relative(score["mean_episode_length"], target.mean_episode_length, RELATIVE_TOLERANCE),
+    }
+    if kind == "expert":
+        return checks
+    replay = get_target(f"{env}-medium-replay-v2")
+    return checks | {
         "replay_ok": within_relative(env_steps, replay.transitions, RELATIVE_TOLERANCE),
         "deterministic_ok": score["deterministic_return_mean"] >= score["return_mean"],
     }
@@ -159,7 +170,7 @@ def judge_buffer(buffer: dict, env: str) -> dict:
     }
 
 
-def pick_medium_by_target(
+def pick_by_target(
     env: str,
     screen: list[dict],
     paths: list[str],
@@ -169,12 +180,16 @@ def pick_medium_by_target(
     score_fn=None,
     buffers: list[dict] | None = None,
     known: list[dict] | None = None,
+    kind: str = "medium",
 ) -> tuple[int, list[dict]]:
-    """``(chosen checkpoint index, table of every scored candidate)`` among ``screen``'s checkpoints
-    (``score_fn(env, path, rule, workers)``: :func:`score_policy`'s dict; ``buffers``: each checkpoint's
-    :func:`buffer_prediction`, whose checks rank after the replay size; ``known``: rows of an earlier
-    table, reused for a candidate with the same policy sha256 and :func:`scoring_settings`)."""
-    target = get_target(f"{env}-medium-v2").normalized_mean
+    """``(chosen checkpoint index, table of every scored candidate)`` among ``screen``'s checkpoints, for
+    D4RL's ``kind`` (medium or expert) dataset (``score_fn(env, path, rule, workers)``: :func:`score_policy`'s
+    dict; ``buffers``: each checkpoint's :func:`buffer_prediction`, whose checks rank after the replay size;
+    ``known``: rows of an earlier table, reused for a candidate with the same policy sha256 and
+    :func:`scoring_settings`)."""
+    if kind not in KINDS:
+        raise ValueError(f"kind={kind!r}: expected one of {KINDS}")
+    target = get_target(f"{env}-{kind}-v2").normalized_mean
     screened = np.array([normalized_score(env, e["return_mean"]) for e in screen])
     order = np.argsort(np.abs(screened - target), kind="stable")[: rule.candidates]
     settings = scoring_settings(rule)
@@ -186,21 +201,26 @@ def pick_medium_by_target(
         )
         s = before if before is not None else (score_fn or score_policy)(env, paths[i], rule, workers)
         s = {k: s[k] for k in SCORE_KEYS}
-        row = {"checkpoint": i, "env_steps": env_steps[i], **s, **judge(s, env, env_steps[i])}
-        if buffers is not None:
+        row = {"checkpoint": i, "env_steps": env_steps[i], **s, **judge(s, env, env_steps[i], kind)}
+        if buffers is not None and kind == "medium":
             row |= {**buffers[i], **judge_buffer(buffers[i], env)}
         table.append(row | {"policy_sha256": sha, "scoring": settings})
     in_band = [r for r in table if r["return_ok"] and r["length_ok"]]
     if not in_band:
-        raise NoCheckpointInBand(_advice(env, table, target), table)
+        raise NoCheckpointInBand(_advice(env, table, target, kind), table)
     best = min(
         in_band,
-        key=lambda r: (not r["replay_ok"], not r.get("buffer_ok", True), not r["deterministic_ok"], abs(r["gap"])),
+        key=lambda r: (
+            not r.get("replay_ok", True),
+            not r.get("buffer_ok", True),
+            not r.get("deterministic_ok", True),
+            abs(r["gap"]),
+        ),
     )
     return best["checkpoint"], table
 
 
-def _advice(env: str, table: list[dict], target: float) -> str:
+def _advice(env: str, table: list[dict], target: float, kind: str) -> str:
     rows = "; ".join(
         f"checkpoint {r['checkpoint']}: {r['normalized_mean']:.1f} (length {r['mean_episode_length']:.0f})"
         for r in table
@@ -208,9 +228,10 @@ def _advice(env: str, table: list[dict], target: float) -> str:
     below = [r["checkpoint"] for r in table if r["gap"] < 0]
     above = [r["checkpoint"] for r in table if r["gap"] > 0]
     crossing = any(b + 1 == a or a + 1 == b for b in below for a in above)
-    fix = (
-        "the curve crosses the band between neighbouring checkpoints: rerun with a smaller --checkpoint_every"
-        if crossing
-        else "the scored checkpoints never cross the band: train another seed or UTD"
-    )
-    return f"{env}: no medium candidate within the target {target:.1f} (±tolerance, length ±20 %): {rows}. {fix}"
+    if crossing:
+        fix = "the curve crosses the band between neighbouring checkpoints: rerun with a smaller --checkpoint_every"
+    elif not above:
+        fix = "the scored checkpoints stay below the band: train longer (a larger --total_steps continues the run)"
+    else:
+        fix = "the scored checkpoints never cross the band: train another seed or UTD"
+    return f"{env}: no {kind} candidate within the target {target:.1f} (±tolerance, length ±20 %): {rows}. {fix}"

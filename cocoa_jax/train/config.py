@@ -56,6 +56,7 @@ class TrainConfig:
     algo_overrides: tuple[tuple[str, Any], ...] = ()  # algorithm config fields, e.g. (("expectile", 0.8),)
     compute_dtype: str = "float32"  # network trunks: "float32" (reference) | "bfloat16" (mixed precision)
     fused_head: bool = False  # +COCOA: the bilinear block's last layer, LayerNorm and product fused (NetConfig)
+    remat_head: bool = False  # +COCOA, unfused: f/g's wide outputs recomputed in the backward (NetConfig)
     cocoa_pipeline: CocoaPipelineConfig = CocoaPipelineConfig()
     # +COCOA, MOPO, MOBILE: a run directory whose fitted models to reuse instead of fitting them again (they
     # depend only on the data, the pipeline config, --seed and the seed index, not on the algorithm).
@@ -115,7 +116,8 @@ class TrainConfig:
         cfg = algos.run_config(
             self.algo, self.task, self.cocoa, self.epochs, self.steps_per_epoch, **dict(self.algo_overrides)
         )
-        return cfg.with_compute_dtype(self.compute_dtype).with_fused_head(self.fused_head)
+        cfg = cfg.with_compute_dtype(self.compute_dtype).with_fused_head(self.fused_head)
+        return cfg.with_remat_head(self.remat_head)
 
     def curve_group_size(self, eval_backend: str, actor_bytes: int = 0) -> int:
         """``eval_group``, or when None: 10 with the CPU evaluator (its cost grows with episodes, so
