@@ -32,7 +32,12 @@ flags.DEFINE_string("dataset", None, "D4RL-layout HDF5 file to report on (defaul
 flags.DEFINE_integer("size", None, "Transitions of the library's generated dataset (default: its full size).")
 flags.DEFINE_string("out", None, "Write the report as JSON here (optional).")
 flags.DEFINE_string("generator_version", None, "An earlier recipe of the library's datasets (default: current).")
-flags.DEFINE_string("render", None, "Instead of measuring: the summary table of this --out JSON.")
+flags.DEFINE_string(
+    "render",
+    None,
+    "Instead of measuring: the summary table of this --out JSON; of several (comma-separated), a later "
+    "file's tasks replace the earlier ones' rows, and the table says which rows came from which",
+)
 flags.DEFINE_string("doc", None, "With --render: write the table into this document's dataset-report block.")
 flags.DEFINE_bool("check", False, "With --render and --doc: exit 1 if the document's block differs.")
 
@@ -125,19 +130,34 @@ def _cell(row: dict) -> str:
     return f"{_fmt(row['ours'])} / {_fmt(row['d4rl'])}{mark}"
 
 
-def summary_table(doc: dict) -> str:
-    """One row per task: ours / D4RL's for each statistic (✗: outside its tolerance), and the verdict."""
-    meta = doc["meta"]
-    lines = [
+def _provenance(meta: dict) -> str:
+    return (
         f"`{meta['command']}` at commit `{meta['commit']}` ({meta['machine']}, generator version "
-        f"`{meta['generator_version']}`). Each cell: ours / D4RL v2's; ✗ marks a statistic outside its "
+        f"`{meta['generator_version']}`)"
+    )
+
+
+def summary_table(docs: dict | list[dict]) -> str:
+    """One row per task: ours / D4RL's for each statistic (✗: outside its tolerance), and the verdict. Of
+    several report documents, a later one's tasks replace the earlier ones' rows (in their place)."""
+    docs = [docs] if isinstance(docs, dict) else docs
+    reports, source = {}, {}
+    for i, doc in enumerate(docs):
+        for r in doc["reports"]:
+            reports[r["task"]], source[r["task"]] = r, i
+    origin = _provenance(docs[0]["meta"])
+    for i, doc in enumerate(docs[1:], start=1):
+        tasks = ", ".join(t for t, s in source.items() if s == i)
+        origin += f"; the rows of {tasks} from {_provenance(doc['meta'])}"
+    lines = [
+        f"{origin}. Each cell: ours / D4RL v2's; ✗ marks a statistic outside its "
         "tolerance (return ±3 points, ±5 for medium-replay and medium-expert; episodes, mean length and "
         "medium-replay size ±20 %).",
         "",
         "| task | " + " | ".join(SUMMARY_STATS) + " | verdict |",
         "|---" * (len(SUMMARY_STATS) + 2) + "|",
     ]
-    for r in doc["reports"]:
+    for r in reports.values():
         if "skipped" in r:
             lines.append(f"| {r['task']} |" + " |" * len(SUMMARY_STATS) + " skipped |")
             continue
@@ -186,7 +206,7 @@ def main(argv):
     del argv
     logging.getLogger("absl").setLevel(logging.WARNING)
     if FLAGS.render is not None:
-        table = summary_table(json.loads(pathlib.Path(FLAGS.render).read_text()))
+        table = summary_table([json.loads(pathlib.Path(f).read_text()) for f in FLAGS.render.split(",")])
         if FLAGS.doc is None:
             print(table)
             return 0

@@ -167,6 +167,22 @@ def test_report_cli_on_a_file(tmp_path, capsys):
     assert text.startswith("intro\n") and text.endswith("outro\n") and "old" not in text
     # 6 steps, 3 complete episodes, D4RL's 2,186 per 1M scaled to 8e-06 of them: every checked cell fails
     assert "| hopper-medium-v2 | " in text and "3 / 0.02 ✗" in text and "| FAIL |" in text
+    # a later report's task replaces the earlier row in its place, and the text says where each came from
+    newer = json.loads(out.read_text())
+    newer["meta"] |= {"commit": "abc1234", "generator_version": "cocoa_jax-datasets-9"}
+    newer["reports"][0]["rows"][0]["ours"] = 7.0  # transitions
+    extra = dict(newer["reports"][0], task="hopper-expert-v2")
+    newer["reports"].append(extra)
+    second = tmp_path / "newer.json"
+    second.write_text(json.dumps(newer))
+    with flagsaver.flagsaver(render=f"{out},{second}", doc=None):
+        assert dataset_report.main([]) == 0
+    table = capsys.readouterr().out
+    assert "; the rows of hopper-medium-v2, hopper-expert-v2 from `python -m" in table
+    assert "at commit `abc1234`" in table and "`cocoa_jax-datasets-9`" in table
+    body = [ln for ln in table.splitlines() if ln.startswith("| hopper")]
+    assert [ln.split(" |")[0] for ln in body] == ["| hopper-medium-v2", "| hopper-expert-v2"]
+    assert body[0].split(" | ")[4].startswith("7 / ")  # the transitions cell, from the newer file
     with flagsaver.flagsaver(task="all", dataset=str(path), size=None, out=None):
         with pytest.raises(Exception, match="--task=all"):
             dataset_report.main([])
