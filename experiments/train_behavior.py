@@ -24,6 +24,12 @@ flags.DEFINE_integer("seed", 0, "SAC seed")
 flags.DEFINE_integer("total_steps", 1_000_000, "env steps over all envs")
 flags.DEFINE_integer("num_envs", 64, "vectorised MJX envs")
 flags.DEFINE_integer("updates_per_step", None, "SAC updates per vector env step (default: num_envs, i.e. UTD 1)")
+flags.DEFINE_list(
+    "updates_schedule",
+    [],
+    "UNTIL:UPDATES pairs, e.g. 51200:32: chunks starting before env step UNTIL make UPDATES updates per vector "
+    "step, later ones --updates_per_step (SACConfig.updates_schedule)",
+)
 flags.DEFINE_integer("random_steps", 10_240, "uniform-random warm-up env steps")
 flags.DEFINE_integer("checkpoint_every", 10_240, "env steps between checkpoints")
 flags.DEFINE_integer("buffer_size", 1_000_000, "replay capacity")
@@ -86,6 +92,14 @@ flags.DEFINE_integer("expert_checkpoint", None, "ship this checkpoint as the exp
 flags.DEFINE_string("policy_dir", None, "where to ship (default cocoa_jax/behavior/policies)")
 
 
+def _schedule(pairs: list[str]) -> tuple[tuple[int, int], ...]:
+    try:
+        return tuple((int(a), int(b)) for a, b in (p.split(":") for p in pairs))
+    except ValueError:
+        msg = f"--updates_schedule={','.join(pairs)}: expected UNTIL:UPDATES pairs, e.g. 51200:32"
+        raise app.UsageError(msg) from None
+
+
 def main(_):
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     if FLAGS.deterministic_gpu:
@@ -100,6 +114,7 @@ def main(_):
             total_steps=FLAGS.total_steps,
             num_envs=FLAGS.num_envs,
             updates_per_step=FLAGS.updates_per_step or FLAGS.num_envs,
+            updates_schedule=_schedule(FLAGS.updates_schedule),
             random_steps=FLAGS.random_steps,
             checkpoint_every=FLAGS.checkpoint_every,
             buffer_size=FLAGS.buffer_size,

@@ -108,6 +108,33 @@ def _tiny_cfg(**kw):
     return sac.SACConfig(**(base | kw))
 
 
+def test_updates_schedule_by_hand_and_its_checks():
+    cfg = _tiny_cfg(updates_schedule=((512, 8), (768, 2)))  # chunks start at 256, 384, 512, 640, 768, ...
+    assert [cfg.updates_for_chunk(k) for k in range(1, 7)] == [8, 8, 2, 2, 4, 4]
+    for bad in (((300, 8),), ((768, 2), (512, 8)), ((512, 0),), ((256, 8),)):
+        with pytest.raises(ValueError, match="updates_schedule"):
+            _tiny_cfg(updates_schedule=bad).validate()
+
+
+def test_updates_schedule_runs_its_chunks_with_their_counts_and_old_runs_resume(tmp_path):
+    """A scheduled run's first chunks are those of a run at the scheduled count (bitwise); later ones
+    differ; a run whose config.json predates the field resumes."""
+    ckpt = lambda d, i: dict(np.load(d / "checkpoints" / f"ckpt_{i:04d}.npz"))  # noqa: E731
+    scheduled = _tiny_cfg(total_steps=256 + 4 * 128, updates_per_step=2, updates_schedule=((512, 8),), eval_episodes=0)
+    sac.train(scheduled, tmp_path / "a", env=ToyEnv(10))
+    sac.train(_tiny_cfg(total_steps=256 + 4 * 128, updates_per_step=8, eval_episodes=0), tmp_path / "b", env=ToyEnv(10))
+    for i in range(3):
+        for k, v in ckpt(tmp_path / "b", i).items():
+            np.testing.assert_array_equal(ckpt(tmp_path / "a", i)[k], v)
+    assert any((ckpt(tmp_path / "a", 4)[k] != v).any() for k, v in ckpt(tmp_path / "b", 4).items())
+    old = tmp_path / "b" / "config.json"
+    saved = json.loads(old.read_text())
+    del saved["updates_schedule"]
+    old.write_text(json.dumps(saved))
+    longer = _tiny_cfg(total_steps=256 + 5 * 128, updates_per_step=8, eval_episodes=0)
+    assert sac.train(longer, tmp_path / "b", env=ToyEnv(10))["checkpoint"] == 5
+
+
 def test_tiny_sac_run_learns_checkpoints_and_provenance(tmp_path):
     cfg = _tiny_cfg(total_steps=256 + 12 * 128, updates_per_step=8, eval_episodes=16, eval_every=6)
     lines = []

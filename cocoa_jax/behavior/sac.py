@@ -66,6 +66,10 @@ class SACConfig:
     total_steps: int = 1_000_000
     num_envs: int = 64  # vectorised MJX envs
     updates_per_step: int = 64  # SAC updates per vector step (UTD = updates_per_step / num_envs)
+    # (until_env_step, updates_per_step) pairs: the chunks that start before until_env_step use that count
+    # (the first pair that applies); later chunks updates_per_step. Shapes a run's learning curve, e.g. fast
+    # early learning then slow progress, so its replay buffer holds what D4RL's did up to the medium.
+    updates_schedule: tuple[tuple[int, int], ...] = ()
     random_steps: int = 10_000  # uniform-random warm-up, no updates (rlkit's min_num_steps_before_training)
     checkpoint_every: int = 10_000  # env steps per compiled chunk = between saved actors
     # --- SAC ---
@@ -94,6 +98,12 @@ class SACConfig:
     def num_chunks(self) -> int:
         return (self.total_steps - self.random_steps) // self.checkpoint_every
 
+    def updates_for_chunk(self, k: int) -> int:
+        """SAC updates per vector step in training chunk ``k`` >= 1 (its rows start at env step
+        ``random_steps + (k - 1) * checkpoint_every``)."""
+        start = self.random_steps + (k - 1) * self.checkpoint_every
+        return next((u for until, u in self.updates_schedule if start < until), self.updates_per_step)
+
     def validate(self) -> None:
         for name in ("checkpoint_every", "random_steps"):
             if getattr(self, name) % self.num_envs:
@@ -104,6 +114,18 @@ class SACConfig:
             raise ValueError(
                 f"SACConfig.total_steps={self.total_steps} leaves no training chunk after random_steps="
                 f"{self.random_steps} with checkpoint_every={self.checkpoint_every}"
+            )
+        untils = [until for until, _ in self.updates_schedule]
+        bad = [
+            (until, u)
+            for until, u in self.updates_schedule
+            if u < 1 or until <= self.random_steps or (until - self.random_steps) % self.checkpoint_every
+        ]
+        if bad or untils != sorted(set(untils)):
+            raise ValueError(
+                f"SACConfig.updates_schedule={self.updates_schedule}: expected (until_env_step, updates) pairs "
+                f"with increasing until_env_step = random_steps + a multiple of checkpoint_every "
+                f"({self.random_steps} + k * {self.checkpoint_every}) and updates >= 1"
             )
         if self.random_steps < self.batch_size:
             raise ValueError(
@@ -246,9 +268,10 @@ def env_step(env: envs_lib.Env, state: envs_lib.State, action: Array, key: Array
     return nxt, trans, s2.done, trans["reward"]
 
 
-def make_chunk(cfg: SACConfig, env: envs_lib.Env, nets: SACNets, steps: int, learn: bool) -> Callable:
+def make_chunk(cfg: SACConfig, env: envs_lib.Env, nets: SACNets, steps: int, n_updates: int) -> Callable:
     """``chunk(run, key, policy_id) -> (run, metrics)``: ``steps`` vector env steps, each followed by
-    ``updates_per_step`` SAC updates if ``learn`` (else uniform random actions, no updates)."""
+    ``n_updates`` SAC updates (0: uniform random actions, no updates: the warm-up)."""
+    learn = n_updates > 0
     act_dim = env.action_size
     v_step = jax.vmap(env_step, in_axes=(None, 0, 0, 0))
     update = make_sac_update(cfg, nets, act_dim)
@@ -264,7 +287,7 @@ def make_chunk(cfg: SACConfig, env: envs_lib.Env, nets: SACNets, steps: int, lea
             k_b, k_u = jax.random.split(k)
             return update(learner, ring_sample(buffer, k_b, cfg.batch_size), k_u)
 
-        learner, m = jax.lax.scan(one, learner, jax.random.split(key, cfg.updates_per_step))
+        learner, m = jax.lax.scan(one, learner, jax.random.split(key, n_updates))
         return learner, jax.tree.map(jnp.mean, m)
 
     def vec_step(carry, key):
@@ -384,6 +407,8 @@ def _start_or_resume(
         return run, 0, 0.0, None
     # Config first: other shapes (buffer_size, num_envs) would otherwise fail inside orbax's restore.
     previous = json.loads(config_path.read_text()) if config_path.exists() else {}
+    # a field added since the run started, at its default, is the run's own program
+    previous = {**json.loads(json.dumps(dataclasses.asdict(SACConfig()))), **previous} if previous else {}
     diff = config_diff(previous, json.loads(config_text))
     if diff == ["total_steps"] and cfg.total_steps >= previous["total_steps"]:
         # a longer run of the same program (chunk keys fold in the chunk index, not the chunk count)
@@ -484,8 +509,15 @@ def train(
     k_init, k_run, k_eval = jax.random.split(jax.random.key(cfg.seed), 3)
     store = CheckpointStore(out / "state", max_to_keep=1)
     run, start, wall_offset, line = _start_or_resume(cfg, out, store, init_run(cfg, env, nets, k_init))
-    warmup = make_chunk(cfg, env, nets, cfg.random_steps // cfg.num_envs, learn=False) if start == 0 else None
-    chunk = make_chunk(cfg, env, nets, cfg.steps_per_chunk, learn=True)
+    warmup = make_chunk(cfg, env, nets, cfg.random_steps // cfg.num_envs, n_updates=0) if start == 0 else None
+    chunks = {}  # compiled chunk per update count (one unless updates_schedule)
+
+    def chunk(k: int) -> Callable:
+        u = cfg.updates_for_chunk(k)
+        if u not in chunks:
+            chunks[u] = make_chunk(cfg, env, nets, cfg.steps_per_chunk, n_updates=u)
+        return chunks[u]
+
     evaluate = make_mjx_evaluate(env, nets, cfg.eval_episodes) if cfg.eval_episodes > 0 else None
     record = make_recorder(cfg, out, evaluate, k_eval)
     n_ckpt = cfg.num_chunks + 1
@@ -493,7 +525,7 @@ def train(
     t0, last_save = time.time() - wall_offset, time.time()
     for k in range(start, end):
         # Chunk 0 is the warm-up; chunk k's rows are tagged with checkpoint k-1, whose params collected them.
-        run, m = (warmup if k == 0 else chunk)(run, jax.random.fold_in(k_run, k), jnp.int32(k - 1))  # pyright: ignore[reportOptionalCall]
+        run, m = (warmup if k == 0 else chunk(k))(run, jax.random.fold_in(k_run, k), jnp.int32(k - 1))  # pyright: ignore[reportOptionalCall]
         line = record(run, k, m, t0)
         if log_fn is not None:
             log_fn(line)
