@@ -188,12 +188,26 @@ def test_report_cli_on_a_file(tmp_path, capsys):
             dataset_report.main([])
 
 
+REPORTS = ("d4rl_match_v2.json", "d4rl_match_v3_halfcheetah.json", "d4rl_match_v3_walker2d.json")
+
+
 def test_datasets_md_holds_the_committed_report():
-    """DATASETS.md's D4RL comparison is the table of the committed report JSON, unedited."""
+    """DATASETS.md's D4RL comparison is the table of the committed report JSONs, unedited; a row measured
+    at an earlier generator version is of data the current version makes from the same policy files."""
+    from cocoa_jax.behavior.policy_io import GENERATOR_VERSION
+    from cocoa_jax.datagen.generate import policy_shas
     from experiments import dataset_report
 
     repo = pathlib.Path(__file__).resolve().parents[1]
-    report = repo / "benchmarks" / "2026-12-18" / "datasets" / "d4rl_match_v2.json"
+    paths = [repo / "benchmarks" / "2026-12-18" / "datasets" / name for name in REPORTS]
     flags.FLAGS.mark_as_parsed()
-    with flagsaver.flagsaver(render=str(report), doc=str(repo / "DATASETS.md"), check=True):
+    with flagsaver.flagsaver(render=",".join(map(str, paths)), doc=str(repo / "DATASETS.md"), check=True):
         assert dataset_report.main([]) == 0
+    version_of = {}
+    for path in paths:
+        doc = json.loads(path.read_text())
+        version_of |= {r["task"]: doc["meta"]["generator_version"] for r in doc["reports"]}
+    for task, version in version_of.items():
+        if version != GENERATOR_VERSION:
+            task_ = data.parse_task(task)
+            assert policy_shas(task_, generator_version=version) == policy_shas(task_), task

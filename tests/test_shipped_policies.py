@@ -54,6 +54,10 @@ def test_cards_are_consistent(version, env):
         target = d4rl_targets.get_target(f"{env}-medium-v2")
         assert abs(m_card.normalized_score - target.normalized_mean) <= target.return_tolerance
         assert m_card.eval_episodes >= 100
+    if "expert rule d4rl_target" in e_card.notes:  # D4RL's expert data mean, scored on enough episodes
+        target = d4rl_targets.get_target(f"{env}-expert-v2")
+        assert abs(e_card.normalized_score - target.normalized_mean) <= target.return_tolerance
+        assert e_card.eval_episodes >= 100
     manifest = json.loads((root / env / "replay.json").read_text())
     assert manifest["medium_checkpoint"] == m_card.checkpoint_index
     assert sum(s["steps"] for s in manifest["segments"]) == manifest["buffer_rows"]
