@@ -112,12 +112,12 @@ def _config(name: str, cocoa: bool, tiny: bool, horizon: int, compute_dtype: str
         init = "orthogonal" if name == "iql" else "torch"
         over["net"] = NetConfig(cocoa=cocoa, hidden_dims=(32, 32), tr_hidden_dims=(16,), embedding_dim=2, init=init)
     if not algos.run_defaults(name).needs_dynamics:
-        return algos.make_config(name, **over).with_compute_dtype(compute_dtype)
+        return algos.make_config(name, **over).with_net(compute_dtype=compute_dtype)
     if FLAGS.rollout_length is not None:
         over["rollout_length"] = FLAGS.rollout_length
     if tiny:
         over["rollout_batch_size"] = 500
-    return algos.paper_config(name, FLAGS.task, **over).with_compute_dtype(compute_dtype)
+    return algos.paper_config(name, FLAGS.task, **over).with_net(compute_dtype=compute_dtype)
 
 
 def _cocoa_states(keys, obs_dim: int, act_dim: int, tiny: bool, seeker_too: bool = True):
@@ -249,10 +249,8 @@ def bench_one(name: str, variant: str, num_seeds: int) -> dict:
     cocoa = variant == "cocoa"
     precomputed = cocoa and FLAGS.anchor_mode == "precomputed"
     config = _config(name, cocoa, FLAGS.tiny, FLAGS.horizon, FLAGS.compute_dtype)
-    if FLAGS.fused_head and cocoa:
-        config = config.with_fused_head(True)
-    if FLAGS.remat_head and cocoa:
-        config = config.with_remat_head(True)
+    if cocoa:
+        config = config.with_net(fused_head=FLAGS.fused_head, remat_head=FLAGS.remat_head)
     root = jax.random.PRNGKey(0)
     seed_keys = jax.random.split(root, num_seeds)
     data = _dataset(jax.random.fold_in(root, 1), FLAGS.dataset_size, obs_dim, act_dim)

@@ -137,10 +137,9 @@ def _provenance(meta: dict) -> str:
     )
 
 
-def summary_table(docs: dict | list[dict]) -> str:
+def summary_table(docs: list[dict]) -> str:
     """One row per task: ours / D4RL's for each statistic (✗: outside its tolerance), and the verdict. Of
     several report documents, a later one's tasks replace the earlier ones' rows (in their place)."""
-    docs = [docs] if isinstance(docs, dict) else docs
     reports, source = {}, {}
     for i, doc in enumerate(docs):
         for r in doc["reports"]:

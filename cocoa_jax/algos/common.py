@@ -89,26 +89,14 @@ class AlgoConfig:
     def net_config(self) -> NetConfig:
         return self.net if self.net is not None else network_defaults(self.algo_name, self.cocoa)
 
-    def with_compute_dtype(self, compute_dtype: str) -> AlgoConfig:
-        """This config with its networks computing in ``compute_dtype`` (unchanged if they already do)."""
+    def with_net(self, **changes: Any) -> AlgoConfig:
+        """This config with those ``NetConfig`` fields set, e.g. ``compute_dtype="bfloat16"`` or
+        ``fused_head=True`` (the same object if they already have those values; the bilinear-block options are
+        no-ops for networks without one)."""
         net = self.net_config()
-        if net.compute_dtype == compute_dtype:
+        if all(getattr(net, k) == v for k, v in changes.items()):
             return self
-        return dataclasses.replace(self, net=dataclasses.replace(net, compute_dtype=compute_dtype))
-
-    def with_fused_head(self, fused_head: bool) -> AlgoConfig:
-        """This config with ``NetConfig.fused_head`` set (a no-op for networks without a bilinear block)."""
-        net = self.net_config()
-        if net.fused_head == fused_head:
-            return self
-        return dataclasses.replace(self, net=dataclasses.replace(net, fused_head=fused_head))
-
-    def with_remat_head(self, remat_head: bool) -> AlgoConfig:
-        """This config with ``NetConfig.remat_head`` set (a no-op for networks without a bilinear block)."""
-        net = self.net_config()
-        if net.remat_head == remat_head:
-            return self
-        return dataclasses.replace(self, net=dataclasses.replace(net, remat_head=remat_head))
+        return dataclasses.replace(self, net=dataclasses.replace(net, **changes))
 
 
 # --------------------------------------------------------------------------------------------------

@@ -116,8 +116,7 @@ class TrainConfig:
         cfg = algos.run_config(
             self.algo, self.task, self.cocoa, self.epochs, self.steps_per_epoch, **dict(self.algo_overrides)
         )
-        cfg = cfg.with_compute_dtype(self.compute_dtype).with_fused_head(self.fused_head)
-        return cfg.with_remat_head(self.remat_head)
+        return cfg.with_net(compute_dtype=self.compute_dtype, fused_head=self.fused_head, remat_head=self.remat_head)
 
     def curve_group_size(self, eval_backend: str, actor_bytes: int = 0) -> int:
         """``eval_group``, or when None: 10 with the CPU evaluator (its cost grows with episodes, so
