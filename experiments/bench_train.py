@@ -203,7 +203,8 @@ def _profile(compiled, states, data, anchors, seed_keys, tag: str) -> dict | Non
     if path is None:
         return None
     stats = trace_stats.device_kernel_stats(path, updates=FLAGS.updates)
-    return {"path": path} if stats is None else {"path": path, **stats}
+    rel = os.path.relpath(path, FLAGS.profile_dir)  # the JSON names no machine path
+    return {"path": rel} if stats is None else {"path": rel, **stats}
 
 
 def _time_rollout(alg, states, data, seed_keys) -> dict:
@@ -292,8 +293,10 @@ def bench_one(name: str, variant: str, num_seeds: int) -> dict:
         if FLAGS.compile_only:
             return _compiled_row(name, variant, num_seeds, cocoa, compile_s, flops_per_update, mem)
 
-        states, m = compiled(states, data, anchors, run_keys)  # warm-up (first execution)
-        jax.block_until_ready((states, m))
+        # Warm-up (first execution). Its metrics, the mean over the first --updates updates from the initial
+        # state, are the ones reported: the timed runs continue from it, so theirs depend on --repeats.
+        states, first = compiled(states, data, anchors, run_keys)
+        jax.block_until_ready((states, first))
         times = []
         for r in range(FLAGS.repeats):
             keys = jax.vmap(lambda k: jax.random.fold_in(k, 10 + r))(seed_keys)  # noqa: B023
@@ -307,7 +310,7 @@ def bench_one(name: str, variant: str, num_seeds: int) -> dict:
             trace = _profile(compiled, states, data, anchors, seed_keys, f"{name}_{variant}_S{num_seeds}")
 
     best = min(times)
-    finite = bool(all(np.isfinite(np.asarray(v)).all() for v in m.values()))
+    finite = bool(all(np.isfinite(np.asarray(v)).all() for d in (first, m) for v in d.values()))
     row = {
         "algo": name,
         "variant": variant,
@@ -353,7 +356,9 @@ def bench_one(name: str, variant: str, num_seeds: int) -> dict:
         ),
         # metrics averaged over the timed updates and the seeds: compare precisions on the same data,
         # keys and update count (rows from before a change on 2026-12-13 hold "final_metrics", the last update's)
-        "mean_metrics": {k: float(np.mean(np.asarray(v))) for k, v in m.items()},
+        # the first --updates updates from the initial state (the warm-up run), seed mean
+        "mean_metrics": {k: float(np.mean(np.asarray(v))) for k, v in first.items()},
+        "metrics_of_updates": [1, FLAGS.updates],
     }
     return row
 

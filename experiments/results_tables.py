@@ -193,8 +193,14 @@ def _bench_command(flags: dict, source: str, extra: str | None) -> str:
         "anchor_mode": "precomputed",
         "unroll": 1,
         "repeats": 3,
+        "fused_head": False,
+        "remat_head": False,
+        "task": "hopper-medium-v2",
+        "rollout_length": None,
     }
-    parts += [f"--{k}={flags[k]}" for k, v in defaults.items() if k in flags and flags[k] != v]
+    for k, v in defaults.items():
+        if k in flags and flags[k] != v:
+            parts.append(f"--{k}" if flags[k] is True else f"--{k}={flags[k]}")
     if extra:
         parts.append(extra)
     return " ".join(parts + [f"--out={Path(source).name}"])

@@ -36,6 +36,27 @@ def kernel_kind(name: str) -> str:
     return re.sub(r"(_\d+)+$", "", name)
 
 
+# Op classes for a time split that sums to the busy kernel time: the first class whose pattern matches the
+# kernel's name. XLA names its fusions by their root ops (``input_reduce_fusion``, ``loop_convert_fusion``);
+# cuBLAS's Hopper GEMMs are ``nvjet_*`` / ``sm90_xmma_*``, XLA's Triton GEMMs ``gemm_fusion_dot*``.
+OP_CLASSES = (
+    ("gemm", re.compile(r"gemm|nvjet|xmma|cutlass|cublas|matmul|\bdot")),
+    ("reduce", re.compile(r"reduce")),
+    ("convert", re.compile(r"convert")),
+    ("copy/transpose", re.compile(r"copy|memcpy|transpose|concatenate|pad|slice|dynamic_update")),
+    ("memset", re.compile(r"memset", re.IGNORECASE)),
+    ("elementwise", re.compile(r"^(loop|wrapped|input)_|fusion")),
+)
+
+
+def op_class(name: str) -> str:
+    """The class of :data:`OP_CLASSES` a kernel belongs to (``other`` if none matches)."""
+    for cls, pattern in OP_CLASSES:
+        if pattern.search(name):
+            return cls
+    return "other"
+
+
 def device_kernel_stats(path: str, updates: int = 1, top: int = 12) -> dict | None:
     """Kernels on the device's stream threads: count, busy time, span, the longest kernels by total
     time and the kernel kinds by count (``kernel_kind``); with ``updates`` (steps in the trace) also per
@@ -85,6 +106,9 @@ def device_kernel_stats(path: str, updates: int = 1, top: int = 12) -> dict | No
     # the span ends at the latest end, which need not be the last-starting kernel's
     span = max(e for _, e in intervals) - intervals[0][0]
     longest = sorted(((n, us) for n, (_, us) in by_name.items()), key=lambda kv: -kv[1])[:top]
+    classes = collections.defaultdict(float)
+    for name, (_, us) in by_name.items():
+        classes[op_class(name)] += us
     return {
         "kernels": len(intervals),
         "busy_us": busy,
@@ -97,6 +121,13 @@ def device_kernel_stats(path: str, updates: int = 1, top: int = 12) -> dict | No
             [k, c / updates, t / updates]
             for k, (c, t) in sorted(kinds.items(), key=lambda kv: (-kv[1][0], kv[0]))[:top]
         ],
+        # [kind, kernels per update, us per update], longest total first
+        "kinds_by_time_per_update": [
+            [k, c / updates, t / updates]
+            for k, (c, t) in sorted(kinds.items(), key=lambda kv: (-kv[1][1], kv[0]))[:top]
+        ],
+        # kernel time per update by op class (sums to the kernels' total time, overlaps counted twice)
+        "op_classes_us_per_update": {c: us / updates for c, us in sorted(classes.items(), key=lambda kv: -kv[1])},
         "kernels_per_update": len(intervals) / updates,
         "busy_us_per_update": busy / updates,
         "span_us_per_update": span / updates,
@@ -125,6 +156,10 @@ def main(argv: list[str]) -> int:
     print("  longest kernels:")
     for name, us in stats["top_kernels_us"]:
         print(f"  {us / per:9.2f} us/update  {name}")
+    print("  kernel time by op class:")
+    total = sum(stats["op_classes_us_per_update"].values())
+    for cls, us in stats["op_classes_us_per_update"].items():
+        print(f"  {us:9.2f} us/update  {100 * us / total:5.1f} %  {cls}")
     print("  most frequent kinds:")
     for kind, count, us in stats["kinds_per_update"]:
         print(f"  {count:7.1f} per update {us:9.2f} us/update  {kind}")

@@ -46,6 +46,26 @@ def test_kernel_stats_counts_stream_kernels_and_merges_overlaps(tmp_path):
     assert (s["kernels_per_update"], s["busy_us_per_update"], s["span_us_per_update"]) == (2.5, 17.5, 50.0)
     # instances of one kind pooled (XLA's numeric suffix dropped), most frequent first, ties by name
     assert s["kinds_per_update"] == [["gemm", 1.0, 10.0], ["loop_add_fusion", 1.0, 5.0], ["copy", 0.5, 5.0]]
+    assert s["kinds_by_time_per_update"][0] == ["gemm", 1.0, 10.0]
+    # every kernel's time in exactly one class (20 us gemm, 10 us copy, 10 us elementwise over 2 updates);
+    # the classes sum to the kernels' time, 40 us, where busy time counts the overlap once (35 us)
+    assert s["op_classes_us_per_update"] == {"gemm": 10.0, "copy/transpose": 5.0, "elementwise": 5.0}
+    assert sum(s["op_classes_us_per_update"].values()) == pytest.approx(40.0 / 2)
+    names = {
+        "nvjet_sm90_tst_128x160_64x5_2x1_v_bz_NNT": "gemm",
+        "sm90_xmma_gemm_f32f32_tf32f32_f32_tn_n_tilesize128x128x32": "gemm",
+        "gemm_fusion_dot_166": "gemm",
+        "input_add_reduce_fusion": "reduce",
+        "input_reduce_select_fusion_3": "reduce",
+        "loop_convert_fusion": "convert",
+        "wrapped_convert_17": "convert",
+        "input_transpose_fusion_1": "copy/transpose",
+        "Memset 0": "memset",
+        "loop_add_fusion_6": "elementwise",
+        "fusion_891": "elementwise",
+        "some_custom_kernel": "other",
+    }
+    assert {n: trace_stats.op_class(n) for n in names} == names
     assert trace_stats.kernel_kind("gemm_fusion_dot_93") == "gemm_fusion_dot"
     assert trace_stats.kernel_kind("memcpy32_post") == "memcpy32_post"
 
