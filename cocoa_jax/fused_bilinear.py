@@ -57,44 +57,78 @@ def ln_stats(h: Array, kernel: Array, bias: Array, eps: float) -> tuple[Array, A
     return mu, rho
 
 
-def _normalised(h, kernel, bias, mu, rho):
-    """x̂ = (h W + b − μ)ρ, [2, R, N]: the one N-wide quantity both passes form (never a residual). The GEMM
-    runs in h's dtype (``kernel`` already in it); the rest in the statistics' dtype."""
+def _normalised(h, kernel, bias, mu, rho, d):
+    """x̂ = (h W + b − μ)ρ as [2, R, T, d] (the N-wide columns as T segments of d): the one N-wide quantity
+    both passes form (never a residual). The GEMM runs in h's dtype (``kernel`` already in it); the rest
+    in the statistics' dtype."""
     y = jnp.matmul(h, kernel).astype(mu.dtype) + bias[:, None, :]
-    return (y - mu[..., None]) * rho[..., None]
+    xhat = (y - mu[..., None]) * rho[..., None]
+    return xhat.reshape(*xhat.shape[:-1], -1, d)
 
 
-def _segment_sum(x: Array, d: int) -> Array:
-    """[R, T·d] -> [R, T]: sum over each run of d columns (index t·d + k)."""
-    return x.reshape(*x.shape[:-1], x.shape[-1] // d, d).sum(-1)
+def _segments(v: Array, d: int) -> Array:
+    """[..., T·d] -> [..., T, d]."""
+    return v.reshape(*v.shape[:-1], -1, d)
+
+
+def _linear_in_xhat(h, kernel, bias, mu, rho, c, d):
+    """Σ_{n∈t} c_n x̂_{r,n} for each row r and segment t, [2, R, T], without forming x̂: with x̂ = (hW + b − μ)ρ
+    it is ρ(h·(W S_c) + b S_c − μ 1 S_c), where S_c sums the c-weighted columns of each segment; one
+    [R, K] × [K, T] GEMM per net. ``c`` [2, N] (row s weights net s's x̂)."""
+    w_c = _segments(kernel.astype(mu.dtype) * c[:, None, :], d).sum(-1)  # [2, K, T]
+    b_c = _segments(bias * c, d).sum(-1)  # [2, T]
+    one_c = _segments(c, d).sum(-1)  # [2, T]
+    hw = jnp.einsum("srk,skt->srt", h.astype(mu.dtype), w_c)
+    return rho[..., None] * (hw + b_c[:, None, :] - mu[..., None] * one_c[:, None, :])
 
 
 def _fwd(h, kernel, bias, scale, beta, d, eps):
     k_gemm = kernel.astype(h.dtype)  # rounded once; the statistics use the same values
     mu, rho = ln_stats(h.astype(bias.dtype), k_gemm.astype(bias.dtype), bias, eps)
-    xhat = _normalised(h, k_gemm, bias, mu, rho)
-    fg = scale[:, None, :] * xhat + beta[:, None, :]
-    z = _segment_sum(fg[0] * fg[1], d)
-    return z, (h, kernel, bias, scale, beta, mu, rho)
+    xhat = _normalised(h, k_gemm, bias, mu, rho, d)
+    fg = _segments(scale, d)[:, None] * xhat + _segments(beta, d)[:, None]
+    z = jnp.sum(fg[0] * fg[1], axis=-1)
+    return z, (h, kernel, bias, scale, beta, mu, rho, z)
+
+
+def _row_terms(h, k_gemm, bias, scale, beta, mu, rho, z, dz, d):
+    """LayerNorm's per-row backward terms a1 = mean_n(dx̂), a2 = mean_n(dx̂∘x̂) of both nets, [2, R, 1, 1],
+    from [R, T] quantities only (no pass over the N-wide tensors). With dx̂_f = γ_f∘dz_N∘ĝ:
+    N·a1_f = Σ_t dz_t P_f,t, P_f,t = Σ_{n∈t} γ_f ĝ = Σ_{n∈t} γ_fγ_g x̂_g + Σ_{n∈t} γ_fβ_g, and
+    N·a2_f = Σ_t dz_t Q_f,t, Q_f,t = Σ_{n∈t} γ_f x̂_f ĝ = z_t − Σ_{n∈t} β_fγ_g x̂_g − Σ_{n∈t} β_fβ_g
+    (z = Σ f̂ĝ with f̂ = γ_f x̂_f + β_f); the g-net's by symmetry."""
+    n = scale.shape[-1]
+    other = lambda v: v[::-1]  # noqa: E731  # row s of the result weights the other net's x̂
+    # Σ_{n∈t} c x̂ of the *other* net: the f row needs g's x̂ and the g row f's, so the weights are built for
+    # the other net and the result flipped back.
+    lin_other = lambda c: other(_linear_in_xhat(h, k_gemm, bias, mu, rho, other(c), d))  # noqa: E731
+    seg = lambda v: _segments(v, d).sum(-1)[:, None, :]  # noqa: E731  # [2, 1, T]
+    p = lin_other(scale * other(scale)) + seg(scale * other(beta))
+    q = z[None] - lin_other(beta * other(scale)) - seg(beta * other(beta))
+    a1 = jnp.sum(dz[None] * p, axis=-1) / n
+    a2 = jnp.sum(dz[None] * q, axis=-1) / n
+    return a1[..., None, None], a2[..., None, None]
 
 
 def _bwd(d, eps, res, dz):
+    """One pass over the recomputed N-wide tensors: dy for both nets, with the column sums for dγ, dβ and db
+    beside it; a1, a2 come from :func:`_row_terms`. Then dh = dy Wᵀ and dW = hᵀdy."""
     del eps  # only through ρ, which is saved
-    h, kernel, bias, scale, beta, mu, rho = res
+    h, kernel, bias, scale, beta, mu, rho, z = res
     k_gemm = kernel.astype(h.dtype)
-    xhat = _normalised(h, k_gemm, bias, mu, rho)
-    fg = scale[:, None, :] * xhat + beta[:, None, :]
-    dz_n = jnp.repeat(dz, d, axis=-1)  # each z_t's cotangent over its d columns
-    d_fg = dz_n[None] * fg[::-1]  # d f̂ = dz_N∘ĝ, d ĝ = dz_N∘f̂
-    d_scale = jnp.sum(d_fg * xhat, axis=1)
-    d_beta = jnp.sum(d_fg, axis=1)
-    d_xhat = scale[:, None, :] * d_fg
-    a1 = d_xhat.mean(-1, keepdims=True)
-    a2 = (d_xhat * xhat).mean(-1, keepdims=True)
-    dy = (rho[..., None] * (d_xhat - a1 - xhat * a2)).astype(h.dtype)
+    a1, a2 = _row_terms(h, k_gemm, bias, scale, beta, mu, rho, z, dz, d)
+    xhat = _normalised(h, k_gemm, bias, mu, rho, d)  # [2, R, T, d]
+    gam, bet = _segments(scale, d)[:, None], _segments(beta, d)[:, None]
+    fg = gam * xhat + bet
+    d_fg = dz[None, ..., None] * fg[::-1]  # d f̂ = dz_N∘ĝ, d ĝ = dz_N∘f̂
+    dy_seg = rho[..., None, None] * (gam * d_fg - a1 - xhat * a2)
+    flat = lambda v: v.reshape(2, -1)  # noqa: E731  # [2, T, d] -> [2, N]
+    d_scale = flat(jnp.sum(d_fg * xhat, axis=1))
+    d_beta = flat(jnp.sum(d_fg, axis=1))
+    d_bias = flat(jnp.sum(dy_seg, axis=1))
+    dy = dy_seg.reshape(*dy_seg.shape[:2], -1).astype(h.dtype)
     dh = jnp.matmul(dy, jnp.swapaxes(k_gemm, -1, -2))
     d_kernel = jnp.matmul(jnp.swapaxes(h, -1, -2), dy, preferred_element_type=kernel.dtype)
-    d_bias = jnp.sum(dy, axis=1, dtype=bias.dtype)
     grads = (dh, d_kernel, d_bias, d_scale, d_beta)
     return tuple(g.astype(p.dtype) for g, p in zip(grads, (h, kernel, bias, scale, beta), strict=True))
 

@@ -79,15 +79,20 @@ def fake_sac_run(run, returns, env_step, histogram):
     ]
 
 
-def jaxpr_dots(jaxpr) -> list:
-    """Every dot_general of a jaxpr and its sub-jaxprs (custom_vjp bodies, pjit, ...)."""
+def jaxpr_eqns(jaxpr, primitive: str) -> list:
+    """Every equation of one primitive in a jaxpr and its sub-jaxprs (custom_vjp bodies, pjit, ...)."""
     found = []
     for eqn in jaxpr.eqns:
-        if eqn.primitive.name == "dot_general":
+        if eqn.primitive.name == primitive:
             found.append(eqn)
         for p in eqn.params.values():
             for sub in p if isinstance(p, (list, tuple)) else [p]:
                 inner = getattr(sub, "jaxpr", None)
                 if inner is not None:
-                    found += jaxpr_dots(getattr(inner, "jaxpr", inner))
+                    found += jaxpr_eqns(getattr(inner, "jaxpr", inner), primitive)
     return found
+
+
+def jaxpr_dots(jaxpr) -> list:
+    """Every dot_general of a jaxpr and its sub-jaxprs."""
+    return jaxpr_eqns(jaxpr, "dot_general")

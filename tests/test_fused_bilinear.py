@@ -14,7 +14,7 @@ import pytest
 from cocoa_jax.fused_bilinear import fused_bilinear_head, ln_stats
 from cocoa_jax.mixed_precision import low_precision_matmul
 from cocoa_jax.networks import LN_EPS, BilinearBlock, NetConfig, make_critic
-from tests.helpers import jaxpr_dots
+from tests.helpers import jaxpr_dots, jaxpr_eqns
 
 
 def _head_operands(key, r, k, t, d, dtype):
@@ -186,6 +186,24 @@ def test_residuals_hold_no_row_by_n_tensor():
     assert not row_by_n(fused), f"fused head keeps a [rows, N] residual: {fused}"
     # what does carry N is the parameters only: kernel [2, K, N] and bias, scale, beta [2, N]
     assert sorted(s for s in fused if n in s) == sorted([(2, k, n), (2, n), (2, n), (2, n)])
+
+
+def test_gradient_reduces_wide_tensors_over_rows_only():
+    """The gradient makes one pass along the N-wide rows (the forward's segment product); LayerNorm's
+    per-row backward terms come from [R, T] quantities, so every other reduction of an [R, N]-sized tensor
+    sums over the rows (the column sums for dγ, dβ, db)."""
+    r, k, t, d = 5, 6, 3, 4
+    ops = _head_operands(jax.random.key(3), r, k, t, d, jnp.float32)
+    w = jax.random.normal(jax.random.key(4), (r, t))
+    grad = jax.make_jaxpr(jax.grad(_loss(lambda *a: fused_bilinear_head(*a, d, LN_EPS), w), argnums=(0, 1, 2, 3, 4)))
+
+    def along_rows(eqn):
+        shape, axes = eqn.invars[0].aval.shape, eqn.params["axes"]
+        wide = t * d in shape or (t in shape and d in shape)
+        return r in shape and wide and shape.index(r) not in axes
+
+    wide = [e for e in jaxpr_eqns(grad(*ops).jaxpr, "reduce_sum") if along_rows(e)]
+    assert len(wide) == 1, [(e.invars[0].aval.shape, e.params["axes"]) for e in wide]
 
 
 def test_fused_head_rejects_no_layernorm_and_bf16_parameters():
