@@ -6,11 +6,13 @@
 #
 # ROW (default: all, in this order): f32, tf32, bf16, bf16_fused, tf32_fused, bf16_remat (one seed,
 # 2,000 updates), bf16_s4, bf16_fused_s4 (four seeds, 500 updates), prof_bf16, prof_bf16_fused (one seed,
-# 1,000 updates, traced with --profile_dir). Each writes OUT_DIR/<row>.json; with HLO=1 the profiled rows
+# 1,000 updates, traced with --profile_dir), bf16_xla_ws, bf16_xla_cudnn_ln (bf16 with one XLA:GPU flag on:
+# Triton warp specialisation, cuDNN LayerNorm). Each writes OUT_DIR/<row>.json; with HLO=1 the profiled rows
 # also dump XLA's optimised HLO (to name the fusions in the trace), packed into OUT_DIR/<row>_hlo.tgz.
 set -u
 OUT=${1:?usage: bench_cql_cocoa.sh OUT_DIR [ROW ...]}; shift
-ROWS=${*:-f32 tf32 bf16 bf16_fused tf32_fused bf16_remat bf16_s4 bf16_fused_s4 prof_bf16 prof_bf16_fused}
+ALL="f32 tf32 bf16 bf16_fused tf32_fused bf16_remat bf16_s4 bf16_fused_s4 prof_bf16 prof_bf16_fused bf16_xla_ws bf16_xla_cudnn_ln"
+ROWS=${*:-$ALL}
 mkdir -p "$OUT"
 BF16="--precision=bfloat16 --compute_dtype=bfloat16"
 one() {
@@ -40,7 +42,11 @@ for row in $ROWS; do
     bf16_fused_s4) one bf16_fused_s4 --seeds=4 --updates=500 --repeats=1 $BF16 --fused_head ;;
     prof_bf16) prof prof_bf16 --seeds=1 --updates=1000 --repeats=1 $BF16 --profile_dir=/tmp/prof ;;
     prof_bf16_fused) prof prof_bf16_fused --seeds=1 --updates=1000 --repeats=1 $BF16 --fused_head --profile_dir=/tmp/prof ;;
-    *) echo "unknown row '$row': expected one of f32 tf32 bf16 bf16_fused tf32_fused bf16_remat bf16_s4 bf16_fused_s4 prof_bf16 prof_bf16_fused"; exit 2 ;;
+    bf16_xla_ws) XLA_FLAGS=--xla_gpu_experimental_enable_triton_warp_specialization=true \
+      one bf16_xla_ws --seeds=1 --updates=2000 --repeats=1 $BF16 ;;
+    bf16_xla_cudnn_ln) XLA_FLAGS=--xla_gpu_enable_cudnn_layer_norm=true \
+      one bf16_xla_cudnn_ln --seeds=1 --updates=2000 --repeats=1 $BF16 ;;
+    *) echo "unknown row '$row': expected one of $ALL"; exit 2 ;;
   esac
 done
 echo "=== done $(date +%T)"
