@@ -1,0 +1,100 @@
+"""experiments.paper_table: the published numbers against their own summary rows, the bootstrap on known
+cases, cells read from run directories, and the tables rendered from them."""
+
+import json
+import statistics
+
+import numpy as np
+import pytest
+
+from experiments import paper_table as pt
+from experiments import published_scores as pub
+
+
+def test_published_table1_reproduces_the_papers_average_row_and_improved_counts():
+    for col, avg in pub.PAPER_AVERAGE.items():
+        values = [pub.PAPER[t][col] for t in pub.TASKS if col in pub.PAPER[t]]
+        assert len(values) == (9 if col[0] == "iql" else 12), col
+        assert round(statistics.fmean(values), 1) == pytest.approx(avg), col
+    for algo, (improved, of) in pub.PAPER_IMPROVED.items():
+        both = [t for t in pub.TASKS if (algo, "cocoa") in pub.PAPER[t]]
+        assert len(both) == of
+        assert sum(pub.PAPER[t][(algo, "cocoa")] > pub.PAPER[t][(algo, "alone")] for t in both) == improved, algo
+
+
+def test_bootstrap_known_cases():
+    # constant arms: the difference is exact and the interval has no width
+    assert pt.bootstrap_diff([3.0, 3.0, 3.0], [1.0, 1.0]) == (2.0, 2.0, 2.0)
+    d, lo, hi = pt.bootstrap_diff([1.0, 2.0, 3.0, 4.0], [0.0, 0.0, 0.0, 0.0], n_boot=4000)
+    assert d == 2.5 and 1.0 <= lo < d < hi <= 4.0
+    # swapping the arms negates the point
+    d2, lo2, hi2 = pt.bootstrap_diff([0.0, 0.0, 0.0, 0.0], [1.0, 2.0, 3.0, 4.0], n_boot=4000)
+    assert d2 == -2.5 and lo2 < d2 < hi2
+    # the average over tasks of one task is that task's difference
+    assert pt.bootstrap_mean_diff([([1.0, 2.0, 3.0, 4.0], [0.0] * 4)], n_boot=4000) == (d, lo, hi)
+    # two tasks: the point is the mean of the task differences
+    assert pt.bootstrap_mean_diff([([2.0, 2.0], [0.0, 0.0]), ([5.0, 5.0], [5.0, 5.0])])[0] == 1.0
+    # the interval's coverage on a normal sample: it holds the true difference (1.0) for most draws
+    rng = np.random.default_rng(0)
+    hits = 0
+    for _ in range(40):
+        a, b = rng.normal(1.0, 1.0, 30), rng.normal(0.0, 1.0, 30)
+        _, lo, hi = pt.bootstrap_diff(a.tolist(), b.tolist(), n_boot=2000, seed=int(rng.integers(1 << 30)))
+        hits += lo <= 1.0 <= hi
+    assert hits >= 33
+
+
+def _cell(root, name, algo, cocoa, task, scores, curve=None, **extra):
+    d = root / name
+    d.mkdir(parents=True)
+    summary = {"algo": algo, "cocoa": cocoa, "task": task, "last_k_score_per_seed": scores, "last_k": 10}
+    (d / "summary.json").write_text(json.dumps({**summary, **extra}))
+    if curve is not None:
+        lines = [json.dumps({"epoch": e, "metrics": {}, "score": s}) for e, s in curve]
+        (d / "metrics.jsonl").write_text("\n".join(lines + [json.dumps({"epoch": 99, "metrics": {}})]))
+    return d
+
+
+def test_cells_from_run_directories_and_their_errors(tmp_path):
+    _cell(tmp_path, "a", "iql", False, "hopper-medium-v2", [60.0, 62.0], curve=[(10, [1.0, 2.0]), (20, [3.0, 5.0])])
+    _cell(tmp_path / "deeper", "b", "iql", True, "hopper-medium-v2", [70.0, 72.0], complete=False, epochs=1000)
+    cells = pt.load_cells(tmp_path)
+    alone, cocoa = cells[("iql", "alone", "hopper-medium")], cells[("iql", "cocoa", "hopper-medium")]
+    assert (alone.mean, alone.std, alone.complete) == (61.0, 1.0, True)
+    assert alone.curve == ((10, 20), ((1.0, 2.0), (3.0, 5.0)))  # rows without a score are not curve points
+    assert (cocoa.complete, cocoa.epochs, cocoa.curve, cocoa.source) == (False, 1000, None, "deeper/b/summary.json")
+
+    _cell(tmp_path, "c", "iql", False, "hopper-medium-v2", [1.0])
+    with pytest.raises(pt.CellError, match=r"a/summary.json and c/summary.json|c/summary.json and a/summary.json"):
+        pt.load_cells(tmp_path)
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "summary.json").write_text(json.dumps({"algo": "iql", "task": "hopper-medium-v2"}))
+    with pytest.raises(pt.CellError, match="bad/summary.json: key 'last_k_score_per_seed' not found"):
+        pt.read_cell(bad / "summary.json", tmp_path)
+    with pytest.raises(pt.CellError, match="not a directory"):
+        pt.load_cells(tmp_path / "nothing")
+
+
+def test_tables_from_cells(tmp_path):
+    root = tmp_path / "results"
+    _cell(root, "iql", "iql", False, "hopper-medium-v2", [64.0, 66.0], curve=[(10, [50.0, 52.0]), (20, [64.0, 66.0])])
+    _cell(root, "iqlc", "iql", True, "hopper-medium-v2", [69.0, 71.0], curve=[(10, [55.0, 57.0]), (20, [69.0, 71.0])])
+    _cell(root, "cql", "cql", False, "walker2d-medium-expert-v2", [100.0, 102.0])
+    out = tmp_path / "table.md"
+    assert pt.main([f"--results={root}", f"--out={out}", f"--plots_dir={tmp_path / 'plots'}", "--n_boot=2000"]) == 0
+    text = out.read_text()
+    # Table 1's layout: ours, the paper's value in brackets; average and improved counts over the same tasks
+    assert "| hopper-medium | — (54.1) | — (61.9) | — (66.0) | 65.0 ± 1.0 (66.3) | 70.0 ± 1.0 (65.5) |" in text
+    assert "101.0 ± 1.0 (109.1)" in text
+    assert "65.0 (66.3), 1 task" in text
+    assert "1 / 0 of 1" in text  # ours improves hopper-medium, the paper's IQL+COCOA does not
+    # +COCOA − alone: 5.0, inside a bootstrap interval; the paper's −0.8 beside it
+    row = next(line for line in text.splitlines() if line.startswith("| IQL | hopper-medium | 2 / 2 |"))
+    lo, hi = (float(x) for x in row.split("[")[1].split("]")[0].split(","))
+    assert "+5.0 [" in row and lo <= 5.0 <= hi and row.endswith("| -0.8 |")
+    assert "| IQL | hopper-medium | 65.0 ± 1.0 | 66.3 | 65.7 ± 8.1 | 67.53 ± 3.78 |" in text
+    assert "| walker2d-medium-expert | 101.0 ± 1.0 (109.1) | — (86.8) | — (109.4) |" in text  # ablation
+    assert (tmp_path / "plots" / "iql_hopper-medium.png").stat().st_size > 0
+    assert not (tmp_path / "plots" / "cql_walker2d-medium-expert.png").exists()  # no curve, no plot
+    assert pt.main([f"--results={tmp_path / 'nothing'}"]) == 1
