@@ -353,7 +353,7 @@ def render(cells: dict, n_boot: int = 10_000) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description="COCOA's Table 1 from a directory of runs.")
     p.add_argument("--results", required=True, help="directory of cells (run directories with summary.json)")
     p.add_argument("--out", default=None, help="write the markdown here (default: print it)")
     p.add_argument("--plots_dir", default=None, help="also write one learning-curve PNG per (algorithm, task)")

@@ -191,6 +191,16 @@ def build_config():
         algo=FLAGS.algo,
         task=FLAGS.task,
         cocoa=FLAGS.cocoa,
+        algo_overrides=tuple(sorted(overrides.items())),
+        cocoa_models_from=FLAGS.cocoa_models_from,
+        **run_fields(),
+    )
+
+
+def run_fields() -> dict:
+    """The TrainConfig fields the flags set for any algorithm (not the algorithm, variant, task, the
+    algorithm's own overrides or a models source): what a sweep's cells share."""
+    return dict(
         num_seeds=FLAGS.num_seeds,
         seed=FLAGS.seed,
         first_seed=FLAGS.first_seed,
@@ -208,12 +218,10 @@ def build_config():
         precompute_anchors=FLAGS.precompute_anchors,
         dataset=FLAGS.dataset,
         dataset_size=FLAGS.dataset_size,
-        algo_overrides=tuple(sorted(overrides.items())),
         compute_dtype=FLAGS.compute_dtype,
         fused_head=FLAGS.fused_head,
         remat_head=FLAGS.remat_head,
         cocoa_pipeline=CocoaPipelineConfig(dynamics_max_epochs=FLAGS.dynamics_max_epochs),
-        cocoa_models_from=FLAGS.cocoa_models_from,
         normalize_states=FLAGS.normalize_states,
         model_buffer_checkpoint=FLAGS.model_buffer_checkpoint,
         replay_rollouts=FLAGS.replay_rollouts,

@@ -1,0 +1,221 @@
+"""A study of many cells (algorithm × variant × task), one after another in one process, restartable.
+
+Each cell trains in its own run directory, ``<workdir>/runs/<cell>``, with :func:`cocoa_jax.train.train`,
+so a killed cell resumes from its checkpoint. A finished cell is written once to
+``<workdir>/results/<cell>/``: the trainer's ``summary.json`` plus what a table needs to cite it (the
+cell, the full config, commit, card) and its ``metrics.jsonl`` (the learning curve). A restarted sweep skips
+the cells whose result exists. Cells of one task whose models would be the same (same data convention and
+reward scaling, seed and pipeline config) fit them once: later cells reuse the first fit
+(``TrainConfig.cocoa_models_from``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import pathlib
+import shutil
+import subprocess
+import time
+from collections.abc import Callable, Iterable
+from typing import Any
+
+from cocoa_jax import algos
+from cocoa_jax.run_io import atomic_write_json, jsonable
+from cocoa_jax.train.config import TrainConfig
+
+log = logging.getLogger(__name__)
+
+D4RL12 = tuple(
+    f"{env}-{kind}-v2"
+    for kind in ("random", "medium", "medium-replay", "medium-expert")
+    for env in ("halfcheetah", "hopper", "walker2d")
+)
+VARIANTS = ("alone", "cocoa")
+# Order of work: the datasets most results are compared on first, the cheap algorithms before the
+# expensive, CQL+COCOA (the slowest update) last.
+_KIND_ORDER = ("medium", "medium-expert", "medium-replay", "random", "expert")
+_ALGO_ORDER = ("iql", "mopo", "mobile", "bc", "cql")
+
+
+@dataclasses.dataclass(frozen=True)
+class Cell:
+    algo: str
+    variant: str  # "alone" | "cocoa"
+    task: str
+
+    def __post_init__(self):
+        if self.algo not in algos.ALGORITHMS:
+            raise ValueError(f"sweep cell algo={self.algo!r}: expected one of {sorted(algos.ALGORITHMS)}")
+        if self.variant not in VARIANTS:
+            raise ValueError(f"sweep cell variant={self.variant!r}: expected one of {VARIANTS}")
+
+    @property
+    def name(self) -> str:
+        return f"{self.algo}-{self.variant}-{self.task}"
+
+
+def _kind(task: str) -> str:
+    env = task.split("-", 1)
+    rest = env[1].rsplit("-", 1)[0] if len(env) > 1 else ""
+    return rest
+
+
+def cells(algo_names: Iterable[str], variants: Iterable[str], tasks: Iterable[str]) -> list[Cell]:
+    """Every (algorithm, variant, task), in the order of work (see the module docstring)."""
+    out = [Cell(a, v, t) for a in algo_names for v in variants for t in tasks]
+
+    def order(c: Cell):
+        kind = _kind(c.task)
+        slowest = c.algo == "cql" and c.variant == "cocoa"
+        return (
+            slowest,
+            _KIND_ORDER.index(kind) if kind in _KIND_ORDER else len(_KIND_ORDER),
+            _ALGO_ORDER.index(c.algo) if c.algo in _ALGO_ORDER else len(_ALGO_ORDER),
+            c.variant != "alone",
+            c.task,
+        )
+
+    return sorted(dict.fromkeys(out), key=order)
+
+
+def cell_config(base: dict[str, Any], cell: Cell) -> TrainConfig:
+    """The run of one cell: the shared TrainConfig fields ``base`` with the cell's algorithm, variant and
+    task. Fields ``base`` leaves out (or sets to None) take the algorithm's defaults, e.g. its epochs."""
+    clash = {"algo", "cocoa", "task"} & set(base)
+    if clash:
+        raise ValueError(f"sweep base config sets {sorted(clash)}: those come from each cell")
+    return TrainConfig(**base, algo=cell.algo, cocoa=cell.variant == "cocoa", task=cell.task)
+
+
+def _models_key(cfg: TrainConfig) -> tuple:
+    """Runs with equal keys fit the same models: the same data as stored (convention, reward scaling,
+    state normalisation), seeds and pipeline config."""
+    d = algos.run_defaults(cfg.algo)
+    return (cfg.task, cfg.dataset, d.convention, d.reward_scaling, cfg.normalize_states, cfg.seed, cfg.first_seed)
+
+
+def _needs_models(cfg: TrainConfig) -> bool:
+    return cfg.cocoa or algos.run_defaults(cfg.algo).needs_dynamics
+
+
+def _fitted(run_dir: pathlib.Path) -> bool:
+    return (run_dir / "checkpoints" / "cocoa_models").exists()
+
+
+def _provenance() -> dict[str, Any]:
+    import jax
+
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            check=True,
+            cwd=pathlib.Path(__file__).resolve().parent,
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        commit = None
+    dev = jax.devices()[0]
+    return {"commit": commit, "card": f"{dev.platform} {dev.device_kind}", "jax": jax.__version__}
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepOutcome:
+    done: list[str]  # cells finished by this call
+    skipped: list[str]  # cells whose result was there already
+    stopped: str | None  # the cell the time budget interrupted (it resumes on the next call)
+    left: list[str]  # cells without a result
+
+
+class _Models:
+    """Run directories whose fitted models later cells may reuse, by models key: +COCOA cells need a
+    +COCOA run's (forward and reverse ensembles, seeker); MOPO/MOBILE alone need a forward ensemble only."""
+
+    def __init__(self):
+        self.full: dict[tuple, pathlib.Path] = {}
+        self.forward: dict[tuple, pathlib.Path] = {}
+
+    def add(self, cfg: TrainConfig, run_dir: pathlib.Path) -> None:
+        if _needs_models(cfg) and _fitted(run_dir):
+            key = _models_key(cfg)
+            self.forward.setdefault(key, run_dir)
+            if cfg.cocoa:
+                self.full.setdefault(key, run_dir)
+
+    def source_for(self, cfg: TrainConfig, run_dir: pathlib.Path) -> str | None:
+        """Where ``cfg``'s run takes its models from: the value its run directory was started with, else a
+        finished fit of the same key, else None (it fits them itself)."""
+        config = run_dir / "config.json"
+        if config.exists():  # a started run resumes with the config it began with
+            return json.loads(config.read_text()).get("train", {}).get("cocoa_models_from")
+        if not _needs_models(cfg):
+            return None
+        src = (self.full if cfg.cocoa else self.forward).get(_models_key(cfg))
+        return None if src is None else str(src)
+
+
+def _write_result(dest: pathlib.Path, run_dir: pathlib.Path, cell: Cell, cfg: TrainConfig, summary: dict) -> None:
+    """The cell's result: the curve first, then the summary, whose presence marks the cell done."""
+    dest.mkdir(parents=True, exist_ok=True)
+    metrics = run_dir / "metrics.jsonl"
+    if metrics.exists():
+        tmp = dest / ".metrics.jsonl.tmp"
+        shutil.copyfile(metrics, tmp)
+        tmp.replace(dest / "metrics.jsonl")
+    record = {k: v for k, v in summary.items() if k != "workdir"}  # no machine path in a result
+    record.update(cell=dataclasses.asdict(cell), variant=cell.variant, config=jsonable(cfg), run=f"runs/{cell.name}")
+    record.update(_provenance())
+    atomic_write_json(dest / "summary.json", record)
+
+
+def run_sweep(
+    base: dict[str, Any],
+    todo: list[Cell],
+    workdir: str | pathlib.Path,
+    *,
+    time_budget_s: float | None = None,
+    progress: bool = True,
+    train_fn: Callable[..., dict] | None = None,
+) -> SweepOutcome:
+    """Train the cells of ``todo`` in order (``base``: the TrainConfig fields they share, see
+    :func:`cell_config`), skipping those with a result; stop at the first cell the time budget interrupts
+    (it resumes on the next call). Returns the cells done now, skipped, and left."""
+    if train_fn is None:
+        from cocoa_jax.train.loop import train as train_fn
+    workdir = pathlib.Path(workdir).expanduser()
+    runs, results = workdir / "runs", workdir / "results"
+    start, models = time.monotonic(), _Models()
+    for cell in todo:  # fits already on disk, from an earlier call
+        models.add(cell_config(base, cell), runs / cell.name)
+    done, skipped, stopped = [], [], None
+    for i, cell in enumerate(todo, 1):
+        if (results / cell.name / "summary.json").exists():
+            skipped.append(cell.name)
+            continue
+        left = None if time_budget_s is None else time_budget_s - (time.monotonic() - start)
+        if left is not None and left <= 0:
+            stopped = cell.name
+            break
+        run_dir = runs / cell.name
+        cfg = cell_config(base, cell)
+        cfg = dataclasses.replace(cfg, cocoa_models_from=models.source_for(cfg, run_dir))
+        log.info(
+            "cell %d/%d: %s%s",
+            i,
+            len(todo),
+            cell.name,
+            f" (models from {cfg.cocoa_models_from})" * bool(cfg.cocoa_models_from),
+        )
+        if progress:
+            print(f"[{i}/{len(todo)}] {cell.name}", flush=True)
+        summary = train_fn(cfg, run_dir, progress=progress, time_budget_s=left)
+        models.add(cfg, run_dir)
+        if not summary.get("complete"):
+            stopped = cell.name
+            break
+        _write_result(results / cell.name, run_dir, cell, cfg, summary)
+        done.append(cell.name)
+    left_cells = [c.name for c in todo if not (results / c.name / "summary.json").exists()]
+    return SweepOutcome(done, skipped, stopped, left_cells)

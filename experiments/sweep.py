@@ -1,0 +1,71 @@
+"""Train a study of cells (algorithm × variant × task) one after another; rerun the command to resume.
+
+    python -m experiments.sweep --algos=iql,mopo --variants=alone,cocoa --tasks=d4rl12 --num_seeds=4 \
+        --workdir=studies/table1 [--time_budget_s=3000]
+
+Every training flag of ``experiments.train`` applies to each cell (epochs, evaluation, precision, ...);
+``--algo``, ``--cocoa``, ``--task`` and the algorithm-specific overrides do not. Finished cells are written
+to ``<workdir>/results/<algo>-<variant>-<task>/`` and skipped on a restart; an interrupted cell resumes from
+its checkpoint in ``<workdir>/runs/``. ``python -m experiments.paper_table --results=<workdir>/results``
+makes the tables.
+"""
+
+from __future__ import annotations
+
+import logging
+
+from absl import app, flags
+
+from experiments import train as train_cli
+from experiments.xla_env import use_compilation_cache
+
+FLAGS = flags.FLAGS
+flags.DEFINE_list("algos", ["iql"], "Algorithms of the study.")
+flags.DEFINE_list("variants", ["alone", "cocoa"], "'alone' and/or 'cocoa'.")
+flags.DEFINE_list("tasks", ["hopper-medium-v2"], "Task names, or 'd4rl12' for COCOA's 12 Gym-MuJoCo tasks.")
+
+
+def _tasks() -> list[str]:
+    from cocoa_jax.train import sweep
+
+    out: list[str] = []
+    for t in FLAGS.tasks:
+        out += list(sweep.D4RL12) if t == "d4rl12" else [t]
+    return out
+
+
+def main(argv):
+    del argv
+    if FLAGS.workdir is None:
+        raise app.UsageError("--workdir is required (the study's directory)")
+    tasks = _tasks()
+    if FLAGS.dataset is not None and len(tasks) > 1:
+        raise app.UsageError(f"--dataset names one file, but --tasks has {len(tasks)} tasks; give one task")
+    import jax
+
+    use_compilation_cache(FLAGS.compilation_cache)
+    if FLAGS.matmul_precision != "default":
+        jax.config.update("jax_default_matmul_precision", FLAGS.matmul_precision)
+    logging.getLogger("absl").setLevel(logging.WARNING)
+    from cocoa_jax.train import sweep
+
+    try:
+        todo = sweep.cells(FLAGS.algos, FLAGS.variants, tasks)
+        base = train_cli.run_fields()
+        if FLAGS.dataset is None:  # generate each task's file first (parallel collection, guarded __main__)
+            from cocoa_jax.datagen.registry import default_workers, get_dataset
+
+            for task in tasks:
+                get_dataset(task, size=FLAGS.dataset_size, workers=default_workers(FLAGS.dataset_size))
+        out = sweep.run_sweep(base, todo, FLAGS.workdir, time_budget_s=FLAGS.time_budget_s)
+    except ValueError as e:
+        raise app.UsageError(str(e)) from None
+    print(f"done now: {len(out.done)}, done before: {len(out.skipped)}, left: {len(out.left)}")
+    if out.stopped:
+        print(f"stopped in {out.stopped}; rerun the same command to resume")
+    for name in out.left:
+        print(f"  left: {name}")
+
+
+if __name__ == "__main__":
+    app.run(main)
