@@ -85,6 +85,14 @@ def test_page_is_short_and_cites_only_repository_files():
         assert bad not in text
 
 
+def test_committed_results_name_no_machine_path():
+    """The JSON a table cites records files by name (relative to its run), not where a machine kept them."""
+    bad = ("/work/", "/root/", "/tmp/", "/home/")
+    for path in sorted(rt.MANIFEST.parent.rglob("*.json*")):
+        text = path.read_text()
+        assert not [b for b in bad if b in text], path.relative_to(rt.MANIFEST.parent)
+
+
 def test_numbers_come_from_the_files(tmp_path):
     row = _run(tmp_path)
     speed = [{"id": "run_x", "run": "S1", "card": "H100", "precision": "TF32 (default)"}]
