@@ -354,9 +354,9 @@ def bench_one(name: str, variant: str, num_seeds: int) -> dict:
                 "rollout_s_per_1000_updates": rollout["rollout_s"] * 1000 / alg.collect.every,
             }
         ),
-        # metrics averaged over the timed updates and the seeds: compare precisions on the same data,
-        # keys and update count (rows from before a change on 2026-12-13 hold "final_metrics", the last update's)
-        # the first --updates updates from the initial state (the warm-up run), seed mean
+        # metrics averaged over the first --updates updates from the initial state (the warm-up run) and the
+        # seeds: compare precisions on the same data, keys and update count (rows from before 2026-12-21 hold
+        # the last timed run's instead, and rows from before 2026-12-13 "final_metrics", the last update's)
         "mean_metrics": {k: float(np.mean(np.asarray(v))) for k, v in first.items()},
         "metrics_of_updates": [1, FLAGS.updates],
     }

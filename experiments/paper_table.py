@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments import published_scores as pub
+from experiments.results_tables import table_lines
 
 NAMES = {"bc": "BC", "cql": "CQL", "iql": "IQL", "mopo": "MOPO", "mobile": "MOBILE"}
 VARIANTS = ("alone", "cocoa", "cocoa_heuristic")  # cocoa_heuristic: +COCOA with heuristic anchors (Table 2)
@@ -152,14 +153,6 @@ def _tasks(n: int) -> str:
     return f"{n} task" if n == 1 else f"{n} tasks"
 
 
-def _table(header: list[str], rows: list[list[str]]) -> list[str]:
-    return [
-        "| " + " | ".join(header) + " |",
-        "|" + "---|" * len(header),
-        *("| " + " | ".join(r) + " |" for r in rows),
-    ]
-
-
 def main_table(cells: dict) -> list[str]:
     """Table 1's layout: ours per cell (mean ± std over seeds), the paper's value in brackets; the average
     over the tasks we have and the paper's over the same tasks; tasks improved by +COCOA."""
@@ -194,7 +187,7 @@ def main_table(cells: dict) -> list[str]:
         )
         improved.append(f"{ours} / {paper} of {len(both)}" if both else "—")
     rows.append(improved)
-    return _table(header, rows)
+    return table_lines(header, rows)
 
 
 def diff_table(cells: dict, n_boot: int) -> list[str]:
@@ -227,7 +220,7 @@ def diff_table(cells: dict, n_boot: int) -> list[str]:
             )
     if not rows:
         return ["No task has both an alone and a +COCOA cell yet."]
-    return _table(["algorithm", "task", "seeds (alone / +COCOA)", "ours: +COCOA − alone [95 % CI]", "paper"], rows)
+    return table_lines(["algorithm", "task", "seeds (alone / +COCOA)", "ours: +COCOA − alone [95 % CI]", "paper"], rows)
 
 
 def reproductions_table(cells: dict) -> list[str]:
@@ -249,7 +242,7 @@ def reproductions_table(cells: dict) -> list[str]:
         )
     if not rows:
         return ["No alone cell yet."]
-    return _table(["algorithm", "task", "ours", "paper", "OfflineRL-Kit", "CORL (last)"], rows)
+    return table_lines(["algorithm", "task", "ours", "paper", "OfflineRL-Kit", "CORL (last)"], rows)
 
 
 def ablation_table(cells: dict) -> list[str]:
@@ -261,7 +254,7 @@ def ablation_table(cells: dict) -> list[str]:
             paper = pub.PAPER_ABLATION[task] if variant == "cocoa_heuristic" else pub.PAPER[task][("cql", variant)]
             row.append(f"{_fmt(cells.get(('cql', variant, task)))} ({_pub(paper)})")
         rows.append(row)
-    return _table(["task", "CQL", "CQL+COCOA w/o A.S.", "CQL+COCOA"], rows)
+    return table_lines(["task", "CQL", "CQL+COCOA w/o A.S.", "CQL+COCOA"], rows)
 
 
 def cells_list(cells: dict) -> list[str]:
@@ -283,7 +276,7 @@ def cells_list(cells: dict) -> list[str]:
             ]
         )
     header = ["cell", "task", "seeds", "complete", "epochs", "last k", "curve", "data sha256", "summary"]
-    return _table(header, rows)
+    return table_lines(header, rows)
 
 
 def plot_curves(cells: dict, out_dir: Path) -> list[Path]:

@@ -102,7 +102,8 @@ def _updates(n: int) -> str:
     return f"{n // 1000}k" if n >= 1000 and n % 1000 == 0 else f"{n:,}"
 
 
-def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+def table_lines(header: list[str], rows: list[list[str]]) -> list[str]:
+    """A markdown table's lines."""
     out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     return out + ["| " + " | ".join(r) + " |" for r in rows]
 
@@ -159,7 +160,7 @@ def _scores(m: dict, src: Sources) -> tuple[list[str], dict[str, dict]]:
             ]
         )
     out += ["## Scores", "", *sec["intro"], ""]
-    out += _table(
+    out += table_lines(
         ["run", "algorithm", "variant", "task", "updates", "seeds", "last-10", "best", "evaluation", "card", "commit"],
         rows,
     )
@@ -339,7 +340,7 @@ class _Speed:
         for title, cells in tables:  # targets after every row, so that a row may compare with a later one
             for r, c in cells:
                 c[9] = self.target(r)
-            out += [f"### {title}", ""] + _table(self.HEADER, [c for _, c in cells]) + [""]
+            out += [f"### {title}", ""] + table_lines(self.HEADER, [c for _, c in cells]) + [""]
         runs = list(self.runs)
         out += ["Commands (the files the numbers are read from, under `benchmarks/`):", "", *self.commands.values()]
         if runs:

@@ -12,12 +12,9 @@ makes the tables.
 
 from __future__ import annotations
 
-import logging
-
 from absl import app, flags
 
 from experiments import train as train_cli
-from experiments.xla_env import use_compilation_cache
 
 FLAGS = flags.FLAGS
 flags.DEFINE_list("algos", ["iql"], "Algorithms of the study.")
@@ -41,23 +38,19 @@ def main(argv):
     tasks = _tasks()
     if FLAGS.dataset is not None and len(tasks) > 1:
         raise app.UsageError(f"--dataset names one file, but --tasks has {len(tasks)} tasks; give one task")
-    import jax
-
-    use_compilation_cache(FLAGS.compilation_cache)
-    if FLAGS.matmul_precision != "default":
-        jax.config.update("jax_default_matmul_precision", FLAGS.matmul_precision)
-    logging.getLogger("absl").setLevel(logging.WARNING)
+    train_cli.set_up_process()
+    from cocoa_jax.data import DatasetError
     from cocoa_jax.train import sweep
 
     try:
         todo = sweep.cells(FLAGS.algos, FLAGS.variants, tasks)
         base = train_cli.run_fields()
-        if FLAGS.dataset is None:  # generate each task's file first (parallel collection, guarded __main__)
-            from cocoa_jax.datagen.registry import default_workers, get_dataset
-
+        if FLAGS.dataset is None:
             for task in tasks:
-                get_dataset(task, size=FLAGS.dataset_size, workers=default_workers(FLAGS.dataset_size))
+                train_cli.generate_dataset(task)
         out = sweep.run_sweep(base, todo, FLAGS.workdir, time_budget_s=FLAGS.time_budget_s)
+    except DatasetError as e:  # a bad or mismatched dataset: the message names file, key and expectation
+        raise SystemExit(f"error: {e}") from None
     except ValueError as e:
         raise app.UsageError(str(e)) from None
     print(f"done now: {len(out.done)}, done before: {len(out.skipped)}, left: {len(out.left)}")

@@ -106,6 +106,11 @@ def device_kernel_stats(path: str, updates: int = 1, top: int = 12) -> dict | No
     # the span ends at the latest end, which need not be the last-starting kernel's
     span = max(e for _, e in intervals) - intervals[0][0]
     longest = sorted(((n, us) for n, (_, us) in by_name.items()), key=lambda kv: -kv[1])[:top]
+
+    def per_update(by: int) -> list:  # the top kinds by count (0) or time (1), ties by name
+        ranked = sorted(kinds.items(), key=lambda kv: (-kv[1][by], kv[0]))[:top]
+        return [[k, c / updates, t / updates] for k, (c, t) in ranked]
+
     classes = collections.defaultdict(float)
     for name, (_, us) in by_name.items():
         classes[op_class(name)] += us
@@ -116,16 +121,9 @@ def device_kernel_stats(path: str, updates: int = 1, top: int = 12) -> dict | No
         "busy_fraction": busy / span if span > 0 else None,
         "mean_kernel_us": sum(e - s for s, e in intervals) / len(intervals),
         "top_kernels_us": [[n, t] for n, t in longest],
-        # [kind, kernels per update, us per update], most frequent first
-        "kinds_per_update": [
-            [k, c / updates, t / updates]
-            for k, (c, t) in sorted(kinds.items(), key=lambda kv: (-kv[1][0], kv[0]))[:top]
-        ],
-        # [kind, kernels per update, us per update], longest total first
-        "kinds_by_time_per_update": [
-            [k, c / updates, t / updates]
-            for k, (c, t) in sorted(kinds.items(), key=lambda kv: (-kv[1][1], kv[0]))[:top]
-        ],
+        # [kind, kernels per update, us per update], most frequent first / longest total first
+        "kinds_per_update": per_update(0),
+        "kinds_by_time_per_update": per_update(1),
         # kernel time per update by op class (sums to the kernels' total time, overlaps counted twice)
         "op_classes_us_per_update": {c: us / updates for c, us in sorted(classes.items(), key=lambda kv: -kv[1])},
         "kernels_per_update": len(intervals) / updates,

@@ -232,14 +232,7 @@ def main(argv):
     del argv
     if FLAGS.workdir is None:
         raise app.UsageError("--workdir is required")
-    if FLAGS.deterministic_gpu:
-        logging.info("XLA_FLAGS=%s", use_deterministic_gpu_ops())
-    import jax
-
-    use_compilation_cache(FLAGS.compilation_cache)
-    if FLAGS.matmul_precision != "default":
-        jax.config.update("jax_default_matmul_precision", FLAGS.matmul_precision)
-    logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs every save at INFO
+    set_up_process()
     try:
         cfg = build_config()
     except ValueError as e:
@@ -248,10 +241,8 @@ def main(argv):
     from cocoa_jax.train import train
 
     try:
-        if cfg.dataset is None:  # a first-use generation collects in parallel here (a guarded __main__)
-            from cocoa_jax.datagen.registry import default_workers, get_dataset
-
-            get_dataset(cfg.task, size=cfg.dataset_size, workers=default_workers(cfg.dataset_size))
+        if cfg.dataset is None:
+            generate_dataset(cfg.task)
         summary = train(cfg, FLAGS.workdir, stop_after=FLAGS.stop_after, time_budget_s=FLAGS.time_budget_s)
     except DatasetError as e:  # a bad or mismatched dataset: the message names file, key and expectation
         raise SystemExit(f"error: {e}") from None
@@ -262,6 +253,27 @@ def main(argv):
         print(f"stopped {where}; rerun the same command to resume")
         return
     print(format_summary(summary))
+
+
+def set_up_process() -> None:
+    """What the process-wide flags set before any training: deterministic GPU ops, the persistent
+    compilation cache, the float32 matmul precision, quieter absl logs."""
+    if FLAGS.deterministic_gpu:
+        logging.info("XLA_FLAGS=%s", use_deterministic_gpu_ops())
+    import jax
+
+    use_compilation_cache(FLAGS.compilation_cache)
+    if FLAGS.matmul_precision != "default":
+        jax.config.update("jax_default_matmul_precision", FLAGS.matmul_precision)
+    logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs every save at INFO
+
+
+def generate_dataset(task: str) -> None:
+    """The task's generated file (--dataset_size), made now if missing: a first-use generation collects in
+    parallel here, in the main process (a guarded __main__), not inside training."""
+    from cocoa_jax.datagen.registry import default_workers, get_dataset
+
+    get_dataset(task, size=FLAGS.dataset_size, workers=default_workers(FLAGS.dataset_size))
 
 
 def format_summary(summary: dict) -> str:

@@ -22,6 +22,7 @@ from collections.abc import Callable, Iterable
 from typing import Any
 
 from cocoa_jax import algos
+from cocoa_jax import data as data_lib
 from cocoa_jax.run_io import atomic_write_json, jsonable
 from cocoa_jax.train.config import TrainConfig
 
@@ -56,18 +57,12 @@ class Cell:
         return f"{self.algo}-{self.variant}-{self.task}"
 
 
-def _kind(task: str) -> str:
-    env = task.split("-", 1)
-    rest = env[1].rsplit("-", 1)[0] if len(env) > 1 else ""
-    return rest
-
-
 def cells(algo_names: Iterable[str], variants: Iterable[str], tasks: Iterable[str]) -> list[Cell]:
     """Every (algorithm, variant, task), in the order of work (see the module docstring)."""
     out = [Cell(a, v, t) for a in algo_names for v in variants for t in tasks]
 
     def order(c: Cell):
-        kind = _kind(c.task)
+        kind = data_lib.parse_task(c.task).kind
         slowest = c.algo == "cql" and c.variant == "cocoa"
         return (
             slowest,
