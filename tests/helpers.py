@@ -11,10 +11,11 @@ from cocoa_jax import algos, data
 from cocoa_jax.run_io import CheckpointStore
 
 
-def write_tiny_hopper(path, reward_shift=0.0):
-    """A small hopper dataset in D4RL layout (random actions with a drift, so returns differ)."""
+def write_tiny_hopper(path, reward_shift=0.0, rows=600):
+    """A small hopper dataset in D4RL layout (random actions with a drift, so returns differ); ``rows`` a
+    multiple of its 50-step episodes."""
     rng = np.random.default_rng(0)
-    n, ep = 600, 50
+    n, ep = rows, 50
     obs = rng.normal(size=(n, 11)).astype(np.float32)
     next_obs = obs + 0.1 * rng.normal(size=(n, 11)).astype(np.float32)
     obs[1:] = np.where((np.arange(1, n) % ep == 0)[:, None], obs[1:], next_obs[:-1])

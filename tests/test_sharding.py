@@ -40,6 +40,22 @@ SCRIPT = textwrap.dedent("""
     assert cfg_rec["seed_devices"] == 4, cfg_rec["seed_devices"]
     assert json.load(open(f"{out}/shard0/config.json"))["seed_devices"] == 1
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=2e-5, atol=1e-6), results[True], results[False])
+    # cells as lanes: two learning rates x 2 seeds = 4 lanes over the 4 devices
+    import dataclasses
+    from cocoa_jax.train.config import LaneCell
+    over = (("net", NetConfig(hidden_dims=(16, 16))),)
+    lanes = {}
+    for shard in (True, False):
+        cfg = TrainConfig(algo="bc", task="hopper-medium-v2", num_seeds=2, epochs=2, steps_per_epoch=5,
+                          batch_size=16, eval_every=100, last_k=1, eval_episodes=1, eval_backend="cpu",
+                          dataset=path, shard_seeds=shard, algo_overrides=over,
+                          cells=(LaneCell("hopper-medium-v2", over),
+                                 LaneCell("hopper-medium-v2", over + (("lr", 1e-3),))))
+        train(cfg, f"{out}/lanes{int(shard)}", progress=False)
+        lanes_cfg = dataclasses.replace(cfg.cell_config(0), num_seeds=4)
+        lanes[shard], _ = final_states(lanes_cfg, __import__("pathlib").Path(f"{out}/lanes{int(shard)}"))
+    assert json.load(open(f"{out}/lanes1/config.json"))["seed_devices"] == 4
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=2e-5, atol=1e-6), lanes[True], lanes[False])
     print("SHARDED_OK")
 """)
 

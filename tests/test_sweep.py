@@ -3,6 +3,7 @@ cells, and a real two-cell study whose results experiments.paper_table reads."""
 
 import json
 
+import numpy as np
 import pytest
 
 from cocoa_jax.networks import NetConfig
@@ -135,3 +136,47 @@ def test_a_real_two_cell_study_feeds_the_table(tmp_path):
     assert set(cells) == {("bc", "alone", "hopper-medium"), ("iql", "alone", "hopper-medium")}
     assert all(len(c.scores) == 2 and c.complete and c.curve is not None for c in cells.values())
     assert "| hopper-medium |" in paper_table.render(cells, n_boot=100)
+
+
+def test_a_lane_study_packs_cells_into_one_program_and_cuts_each_cells_result(tmp_path, monkeypatch):
+    d4rl = tmp_path / "d4rl"
+    d4rl.mkdir()
+    write_tiny_hopper(d4rl / "hopper_medium-v2.hdf5")
+    write_tiny_hopper(d4rl / "hopper_medium_replay-v2.hdf5", reward_shift=3.0, rows=400)
+    monkeypatch.setenv("D4RL_DATASET_DIR", str(d4rl))
+    base = dict(
+        num_seeds=2,
+        epochs=2,
+        steps_per_epoch=5,
+        batch_size=16,
+        eval_episodes=2,
+        eval_every=1,
+        last_k=1,
+        eval_backend="cpu",
+        algo_overrides=(("net", NetConfig(hidden_dims=(16, 16))),),
+    )
+    tasks = ["hopper-medium-v2", "hopper-medium-replay-v2"]
+    todo = sweep.cells(["iql"], ["alone"], tasks, grid={"expectile": [0.7, 0.9]})
+    names = [c.name for c in todo]
+    assert "iql-alone-hopper-medium-replay-v2-expectile=0.9" in names and len(names) == 4
+    assert [len(g) for g in sweep.lane_groups(base, todo)] == [4]  # two tasks × two expectiles: one program
+    out = sweep.run_sweep(base, todo, tmp_path / "lanes", progress=False, lanes=True)
+    assert sorted(out.done) == sorted(names) and not out.left
+    (group_dir,) = (tmp_path / "lanes" / "runs").iterdir()
+    assert group_dir.name.startswith("iql-alone-hopper-4lanes-")
+    again = sweep.run_sweep(base, todo, tmp_path / "lanes", progress=False, lanes=True)
+    assert sorted(again.skipped) == sorted(names) and not again.done
+
+    # one of those cells the usual way, alone: the same scores and the same curve
+    cell = next(c for c in todo if c.name == "iql-alone-hopper-medium-replay-v2-expectile=0.9")
+    sweep.run_sweep(base, [cell], tmp_path / "alone", progress=False)
+    read = lambda root, f: (root / "results" / cell.name / f).read_text()  # noqa: E731
+    lane, alone = (json.loads(read(tmp_path / r, "summary.json")) for r in ("lanes", "alone"))
+    np.testing.assert_allclose(lane["last_k_score_per_seed"], alone["last_k_score_per_seed"], rtol=1e-4)
+    assert lane["lane_group"]["run"] == group_dir.name and lane["lane_group"]["lanes"] == [6, 8]
+    assert lane["config"] == alone["config"] and lane["data"]["sha256"] == alone["data"]["sha256"]
+    for r_lane, r_alone in zip(
+        *(map(json.loads, read(tmp_path / r, "metrics.jsonl").splitlines()) for r in ("lanes", "alone")), strict=True
+    ):
+        for k, v in r_alone["metrics"].items():
+            np.testing.assert_allclose(r_lane["metrics"][k], v, rtol=2e-5, atol=1e-6)

@@ -37,6 +37,9 @@ BC_COCOA_NET = NetConfig(cocoa=True, hidden_dims=(100, 100), tr_hidden_dims=(64,
 
 # run_bc.py defaults: 200 epochs of 1000 updates, 20 evaluation episodes per epoch.
 RUN_DEFAULTS = RunDefaults(epochs=200, eval_episodes=20)
+# Config fields that may differ between the lanes of one program (cocoa_jax.train.lanes): used only as
+# numbers inside the update, so they can be traced per lane.
+LANE_FIELDS = ("lr",)
 
 
 @dataclasses.dataclass(frozen=True)

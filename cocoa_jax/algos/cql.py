@@ -53,6 +53,9 @@ LSE_GROUPINGS = ("per_row", "per_state")
 
 # run_cql.py defaults: 1000 epochs of 1000 updates, 10 evaluation episodes.
 RUN_DEFAULTS = RunDefaults(epochs=1000, eval_episodes=10)
+# Config fields that may differ between the lanes of one program (cocoa_jax.train.lanes): used only as
+# numbers inside the update, so they can be traced per lane.
+LANE_FIELDS = ("cql_weight", "temperature")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -46,6 +46,9 @@ ADVANTAGE_V = ("updated", "pre_update")
 # run_iql.py (its defaults and normalize_rewards): 1000 epochs, 10 episodes, rewards ×1000/(R_max − R_min), and the
 # actor's cosine LR spans the run.
 RUN_DEFAULTS = RunDefaults(epochs=1000, eval_episodes=10, reward_scaling="return_range", schedule_spans_run=True)
+# Config fields that may differ between the lanes of one program (cocoa_jax.train.lanes): used only as
+# numbers inside the update, so they can be traced per lane (expectile None resolves to expectile_value).
+LANE_FIELDS = ("expectile", "temperature")
 
 
 @dataclasses.dataclass(frozen=True)

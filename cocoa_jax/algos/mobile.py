@@ -39,6 +39,9 @@ RUN_DEFAULTS = RunDefaults(
     schedule_spans_run=True,
     needs_dynamics=True,
 )
+# Config fields that may differ between the lanes of one program (cocoa_jax.train.lanes): used only as
+# numbers in the update and the rollouts, so they can be traced per lane (h_r changes shapes: not one).
+LANE_FIELDS = ("penalty_coef",)
 
 # (β, h_r) per task. Alone: the official MOBILE configs (yihaosun1124/mobile configs/gym/*.py; they differ
 # from the Kit's run_example/run_mobile.py docstring on halfcheetah-medium-expert), with their

@@ -37,7 +37,7 @@ from cocoa_jax.algos.common import (
     init_train_state,
     sgd_step,
 )
-from cocoa_jax.data.buffer import Batch, uniform_rows
+from cocoa_jax.data.buffer import Batch, LaneRows, row_indices, take_rows
 from cocoa_jax.networks import make_actor, make_critic
 
 Array = jax.Array
@@ -235,9 +235,9 @@ def make_rollouts(
     h, n = config.rollout_length, config.rollout_batch_size
     anchors_of = (lambda cocoa, x: jax.lax.stop_gradient(anchor_fn(cocoa, x, None))) if config.cocoa else None  # pyright: ignore[reportOptionalCall]
 
-    def rollout(state: ModelBasedState, data: Batch, key: Array):
+    def rollout(state: ModelBasedState, data: Batch | LaneRows, key: Array):
         k_start, k_steps = jax.random.split(key)
-        obs0 = data.observations[uniform_rows(k_start, data.observations.shape[0], n)]
+        obs0 = take_rows(data, row_indices(data, k_start, n)).observations
         model = forward_model(state)
 
         def step(carry, k):

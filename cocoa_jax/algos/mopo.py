@@ -30,6 +30,9 @@ Array = jax.Array
 RUN_DEFAULTS = RunDefaults(
     epochs=3000, eval_episodes=10, convention="stored_next", schedule_spans_run=True, needs_dynamics=True
 )
+# Config fields that may differ between the lanes of one program (cocoa_jax.train.lanes): used only as
+# numbers in the update and the rollouts, so they can be traced per lane (h_r changes shapes: not one).
+LANE_FIELDS = ("penalty_coef",)
 
 # (λ, h_r) per task. Alone: the docstring at the top of the Kit's run_example/run_mopo.py (it names no
 # random task, which keep the script's defaults 2.5 / 1). +COCOA: the COCOA paper's hyperparameter table

@@ -57,6 +57,12 @@ def run_defaults(name: str) -> RunDefaults:
     return _module(name)[1].RUN_DEFAULTS
 
 
+def lane_fields(name: str) -> tuple[str, ...]:
+    """Config fields of ``name`` that may differ between the lanes of one program (the module's
+    ``LANE_FIELDS``: numbers used only arithmetically in the update and rollouts); none if it declares none."""
+    return tuple(getattr(_module(name)[1], "LANE_FIELDS", ()))
+
+
 def run_config(name: str, task: str, cocoa: bool, epochs: int, steps_per_epoch: int, **overrides) -> AlgoConfig:
     """``paper_config`` for a run of ``epochs`` × ``steps_per_epoch`` updates: an LR schedule that spans
     the run (``RunDefaults.schedule_spans_run``) gets the run's length unless ``overrides`` set it."""

@@ -7,7 +7,16 @@ Online data (replay buffers, model rollouts) goes into a :class:`RingBuffer`; bo
 :func:`uniform_rows`.
 """
 
-from cocoa_jax.data.buffer import Batch, sample, sample_per_seed, to_device, uniform_rows
+from cocoa_jax.data.buffer import (
+    Batch,
+    LaneRows,
+    row_indices,
+    sample,
+    sample_per_seed,
+    take_rows,
+    to_device,
+    uniform_rows,
+)
 from cocoa_jax.data.d4rl import (
     RawDataset,
     default_dataset_dir,
@@ -32,6 +41,7 @@ from cocoa_jax.data.tasks import ENVS, EnvSpec, Task, get_env_spec, normalized_s
 
 __all__ = [
     "Batch",
+    "LaneRows",
     "CONVENTIONS",
     "DatasetError",
     "ENVS",
@@ -50,6 +60,7 @@ __all__ = [
     "normalized_score",
     "parse_task",
     "qlearning_dataset",
+    "row_indices",
     "ring_init",
     "ring_push",
     "ring_sample",
@@ -57,6 +68,7 @@ __all__ = [
     "sample_per_seed",
     "scale_rewards_by_return_range",
     "split_trajectories",
+    "take_rows",
     "to_device",
     "trajectory_ends",
     "trajectory_returns",

@@ -46,6 +46,30 @@ def uniform_rows(key: jax.Array, num_rows: int | jax.Array, batch_size: int) -> 
     return jax.random.randint(key, (batch_size,), 0, num_rows)
 
 
+class LaneRows(struct.PyTreeNode):
+    """Rows ``[start, start + size)`` of a dataset that several lanes share: the datasets of several cells
+    concatenated once on the device (``cocoa_jax.train.lanes``), each lane drawing from its own cell's rows.
+    Under ``vmap`` the data is shared (in_axes None) and ``start``/``size`` are per lane."""
+
+    data: Batch
+    start: jax.Array  # int32 []
+    size: jax.Array  # int32 []
+
+
+def row_indices(rows: Batch | LaneRows, key: jax.Array, n: int) -> jax.Array:
+    """``n`` uniform row indices of ``rows``, local to it (``[0, size)``): what anchors and rows are taken by."""
+    if isinstance(rows, LaneRows):
+        return uniform_rows(key, rows.size, n)
+    return uniform_rows(key, rows.observations.shape[0], n)
+
+
+def take_rows(rows: Batch | LaneRows, idx: jax.Array) -> Batch:
+    """The rows at local indices ``idx`` (from :func:`row_indices`)."""
+    if isinstance(rows, LaneRows):
+        return jax.tree.map(lambda x: x[rows.start + idx], rows.data)
+    return jax.tree.map(lambda x: x[idx], rows)
+
+
 def sample(data: Batch, key: jax.Array, batch_size: int) -> Batch:
     """``batch_size`` rows drawn uniformly with replacement (jit-able; batch_size is static)."""
     idx = uniform_rows(key, data.observations.shape[0], batch_size)

@@ -6,13 +6,14 @@
 * ``models``: the frozen models (+COCOA: seeker and dynamics; MOPO / MOBILE: the forward ensemble; fit, restore,
   reuse) and the dataset's anchors;
 * ``epoch``: one compiled epoch (nested scans over rollout periods and updates, vmapped over seeds);
+* ``lanes``: cells as lanes (several tasks / hyperparameter values × seeds in one program);
 * ``curve``: learning-curve snapshot groups, their evaluation keys, the evaluator;
 * ``resume``: the checkpoint layout and the resume checks;
 * ``progress``: the run's clock (compile/train/eval seconds over every call, the time budget);
 * ``loop``: :func:`train`, set up → restore → epochs → finish.
 """
 
-from cocoa_jax.train.config import TrainConfig
+from cocoa_jax.train.config import LaneCell, TrainConfig
 from cocoa_jax.train.dataset import load_raw, prepare_transitions
 from cocoa_jax.train.epoch import Carry, make_epoch_fn, scan_mean_metrics
 from cocoa_jax.train.loop import train
@@ -20,6 +21,7 @@ from cocoa_jax.train.progress import TIMING_KEYS
 
 __all__ = [
     "Carry",
+    "LaneCell",
     "TIMING_KEYS",
     "TrainConfig",
     "load_raw",

@@ -9,6 +9,7 @@ from typing import Any
 from cocoa_jax import algos
 from cocoa_jax import data as data_lib
 from cocoa_jax.cocoa.pipeline import CocoaPipelineConfig
+from cocoa_jax.run_io import jsonable
 
 EVAL_BACKENDS = ("auto", "mjx", "cpu")
 MODEL_BUFFER_FORMATS = ("rows", "replay")
@@ -17,6 +18,16 @@ MJX_EVAL_BATCH = 1024  # episodes per MJX evaluation call the automatic eval_gro
 # The automatic eval_group keeps its [G, S] actor buffer (on the device and in every checkpoint) under
 # this: CQL+COCOA's 8192-wide actor is 19 MB a seed, so 4 seeds get groups of 3, not 26.
 MAX_CURVE_BUFFER_BYTES = 256 * 2**20
+
+
+@dataclasses.dataclass(frozen=True)
+class LaneCell:
+    """One cell of a lane group: a task and the algorithm overrides that set it apart (``TrainConfig.cells``).
+    The cells of one program share everything else; they may differ in the task (one env's datasets) and
+    in the algorithm's ``LANE_FIELDS`` (numbers, traced per lane)."""
+
+    task: str
+    algo_overrides: tuple[tuple[str, Any], ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,6 +81,31 @@ class TrainConfig:
     # between machines; see train.model_buffer). replay_rollouts: the record's length (None: automatic).
     model_buffer_checkpoint: str = "rows"
     replay_rollouts: int | None = None
+    # Several cells side by side as lanes of one program (cocoa_jax.train.lanes): lane c·S + s is seed s of
+    # cells[c]. Empty: the one cell (task, algo_overrides). When set, task and algo_overrides are cells[0]'s.
+    cells: tuple[LaneCell, ...] = ()
+
+    def record(self) -> dict[str, Any]:
+        """The config as JSON (config.json's "train"); ``cells`` only when set, so that the runs started
+        before the field existed resume."""
+        out = jsonable(self)
+        if not self.cells:
+            del out["cells"]
+        return out
+
+    def cell_list(self) -> tuple[LaneCell, ...]:
+        """The cells this run trains as lanes (one when ``cells`` is empty)."""
+        return self.cells or (LaneCell(self.task, self.algo_overrides),)
+
+    @property
+    def num_lanes(self) -> int:
+        """The length of the vmapped axis: cells × seeds."""
+        return len(self.cell_list()) * self.num_seeds
+
+    def cell_config(self, i: int) -> TrainConfig:
+        """Cell ``i`` as a run of its own (what it trains, and what its lanes must equal)."""
+        cell = self.cell_list()[i]
+        return dataclasses.replace(self, task=cell.task, algo_overrides=cell.algo_overrides, cells=())
 
     @property
     def needs_frozen_models(self) -> bool:
@@ -97,6 +133,8 @@ class TrainConfig:
                 f"TrainConfig.normalize_states: only for a model-free algorithm alone, not {self.algo}"
                 f"{'+COCOA' if self.cocoa else ''} (its models and anchors work on raw states)"
             )
+        if self.cells:
+            self._check_cells()
         for name in (
             "num_seeds",
             "epochs",
@@ -111,6 +149,26 @@ class TrainConfig:
         ):
             if getattr(self, name) is not None and getattr(self, name) < 1:  # eval_group None: automatic
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+    def _check_cells(self) -> None:
+        first = self.cells[0]
+        if (self.task, tuple(self.algo_overrides)) != (first.task, tuple(first.algo_overrides)):
+            raise ValueError(
+                f"TrainConfig.cells: task and algo_overrides must be cells[0]'s ({first.task!r}, "
+                f"{first.algo_overrides!r}), got ({self.task!r}, {self.algo_overrides!r})"
+            )
+        envs = {data_lib.parse_task(c.task).env.name for c in self.cells}
+        if len(envs) > 1:
+            raise ValueError(f"TrainConfig.cells: the lanes of one program share an env, got tasks of {sorted(envs)}")
+        one_task = len({c.task for c in self.cells}) == 1
+        for name, bad in (
+            ("dataset", self.dataset is not None and not one_task),  # one file: cells of one task only
+            ("normalize_states", self.normalize_states),
+            ("cocoa_models_from", self.cocoa_models_from is not None),
+            ("model_buffer_checkpoint='replay'", self.model_buffer_checkpoint == "replay"),
+        ):
+            if bad and len(self.cells) > 1:
+                raise ValueError(f"TrainConfig.{name} applies to one cell; it is not supported with several cells")
 
     def algo_config(self) -> algos.AlgoConfig:
         cfg = algos.run_config(
@@ -129,10 +187,10 @@ class TrainConfig:
         if eval_backend == "cpu":
             wanted = CPU_EVAL_GROUP
         else:
-            wanted = max(CPU_EVAL_GROUP, math.ceil(MJX_EVAL_BATCH / (self.num_seeds * self.eval_episodes)))
+            wanted = max(CPU_EVAL_GROUP, math.ceil(MJX_EVAL_BATCH / (self.num_lanes * self.eval_episodes)))
             wanted = min(wanted, len(self.eval_epochs()))
         if actor_bytes > 0:
-            wanted = min(wanted, MAX_CURVE_BUFFER_BYTES // (self.num_seeds * actor_bytes))
+            wanted = min(wanted, MAX_CURVE_BUFFER_BYTES // (self.num_lanes * actor_bytes))
         return max(1, wanted)
 
     def eval_epochs(self) -> list[int]:

@@ -24,6 +24,7 @@ from flax import struct
 from cocoa_jax import algos
 from cocoa_jax import data as data_lib
 from cocoa_jax.data.ring import RingBuffer, ring_init, ring_push, ring_sample
+from cocoa_jax.train.lanes import LaneAnchors, with_values
 from cocoa_jax.train.model_buffer import init_record, record_rollout, replay_capacity
 
 
@@ -60,11 +61,11 @@ def epoch_keys(seed_keys: jax.Array, epoch: int) -> jax.Array:
     return jax.vmap(jax.random.fold_in, in_axes=(0, None))(seed_keys, epoch)
 
 
-def dataset_rows(algo: algos.Algorithm, agent, data: data_lib.Batch, anchors, key: jax.Array, n: int):
+def dataset_rows(algo: algos.Algorithm, agent, data: data_lib.Batch | data_lib.LaneRows, anchors, key, n: int):
     """``n`` dataset rows drawn uniformly, with their anchors under +COCOA: the precomputed ones
-    (``anchors``, a ``DatasetAnchors``) or, without them, computed on the fly."""
-    idx = data_lib.uniform_rows(key, data.observations.shape[0], n)
-    b = jax.tree.map(lambda x: x[idx], data)
+    (``anchors``: a ``DatasetAnchors``, or a lane's ``lanes.LaneAnchors``) or, without them, computed on the fly."""
+    idx = data_lib.row_indices(data, key, n)
+    b = data_lib.take_rows(data, idx)
     if anchors is not None:
         anc, nxt = anchors.take(idx)
         return algos.AnchoredBatch(b.observations, b.actions, b.rewards, b.next_observations, b.terminals, anc, nxt)
@@ -154,22 +155,37 @@ def _periods(algo: algos.Algorithm, carry: Carry, data, anchors, key: jax.Array,
     return carry, {**metrics, "model_rows": carry.buffer.size.astype(jnp.float32)}
 
 
+def _one_seed(algo: algos.Algorithm, carry: Carry, data, anchors, key, steps: int, batch_size: int):
+    if algo.collect is not None:
+        return _periods(algo, carry, data, anchors, key, steps, batch_size)
+    batch_fn = lambda st, k: dataset_rows(algo, st, data, anchors, k, batch_size)  # noqa: E731
+    agent, metrics = _updates(algo, batch_fn, carry.agent, jax.random.split(key, steps))
+    return carry.replace(agent=agent), metrics
+
+
 @functools.lru_cache(maxsize=16)
-def make_epoch_fn(algo: algos.Algorithm, steps: int, batch_size: int, with_anchors: bool):
+def make_epoch_fn(algo: algos.Algorithm, steps: int, batch_size: int, with_anchors: bool, lanes: bool = False):
     """``epoch(carry[S], data, anchors[S] | None, keys[S]) -> (carry, mean metrics[S])``, jitted; the
-    dataset is shared by the seeds (never copied per seed) and the carry is donated."""
+    dataset is shared by the seeds (never copied per seed) and the carry is donated.
+
+    ``lanes``: cells as lanes (``train.lanes``), ``epoch(carry[L], data, anchors[slots] | None, keys[L],
+    index[L])``: each lane draws from its task's rows of the concatenated data, reads its slot's anchors
+    and trains with its own values of the traced hyperparameters (``lanes.LaneIndex``)."""
     if algo.collect is not None and steps % algo.collect.every:
         raise ValueError(
             f"steps_per_epoch={steps} must be a multiple of the algorithm's rollout period "
             f"({algo.collect.every} updates)"
         )
+    if not lanes:
 
-    def one_seed(carry: Carry, data: data_lib.Batch, anchors, key):
-        if algo.collect is not None:
-            return _periods(algo, carry, data, anchors, key, steps, batch_size)
-        batch_fn = lambda st, k: dataset_rows(algo, st, data, anchors, k, batch_size)
-        agent, metrics = _updates(algo, batch_fn, carry.agent, jax.random.split(key, steps))
-        return carry.replace(agent=agent), metrics
+        def one_seed(carry: Carry, data: data_lib.Batch, anchors, key):  # (its name shows in compile logs)
+            return _one_seed(algo, carry, data, anchors, key, steps, batch_size)
 
-    anchors_axis = 0 if with_anchors else None
-    return jax.jit(jax.vmap(one_seed, in_axes=(0, None, anchors_axis, 0)), donate_argnums=0)
+        return jax.jit(jax.vmap(one_seed, in_axes=(0, None, 0 if with_anchors else None, 0)), donate_argnums=0)
+
+    def one_lane(carry: Carry, data: data_lib.Batch, anchors, key, index):
+        rows = data_lib.LaneRows(data, index.start, index.size)
+        anc = None if anchors is None else LaneAnchors(anchors, index.slot)
+        return _one_seed(with_values(algo, index.values), carry, rows, anc, key, steps, batch_size)
+
+    return jax.jit(jax.vmap(one_lane, in_axes=(0, None, None, 0, 0)), donate_argnums=0)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import logging
 import pathlib
 import time
@@ -30,7 +31,7 @@ from cocoa_jax import data as data_lib
 from cocoa_jax.cocoa.pipeline import FitInterrupted
 from cocoa_jax.run_io import CheckpointStore, RunLogger, atomic_write_json, jsonable, plot_learning_curves
 from cocoa_jax.sharding import SeedSharding, seed_sharding
-from cocoa_jax.train import curve, model_buffer, models, resume
+from cocoa_jax.train import curve, lanes, model_buffer, models, resume
 from cocoa_jax.train.config import TrainConfig
 from cocoa_jax.train.dataset import load_raw, normalized_act, prepare_transitions
 from cocoa_jax.train.epoch import Carry, epoch_keys, init_buffer, init_rollout_record, make_epoch_fn
@@ -53,16 +54,19 @@ class RunKeys:
 
     @classmethod
     def of(cls, cfg: TrainConfig) -> RunKeys:
+        """The keys of ``cfg``'s lanes: each cell's lanes take the seeds' keys (``cocoa`` stays per seed:
+        the frozen models are fitted per task and seed)."""
         root = jax.random.key(cfg.seed)
         global_seeds = jnp.arange(cfg.num_seeds) + cfg.first_seed
         seed_roots = jax.vmap(lambda i: jax.random.fold_in(root, i))(global_seeds)
         child = lambda j: jax.vmap(lambda k: jax.random.fold_in(k, j))(seed_roots)
+        c = len(cfg.cell_list())
         return cls(
-            init=child(0),
-            train=child(1),
+            init=lanes.tile_lanes(child(0), c),
+            train=lanes.tile_lanes(child(1), c),
             cocoa=child(2),
             eval=jax.random.fold_in(root, 2**31 - 1),
-            global_seeds=global_seeds,
+            global_seeds=lanes.tile_lanes(global_seeds, c),
         )
 
 
@@ -76,8 +80,10 @@ class Setup:
     store: CheckpointStore
     placement: SeedSharding
     keys: RunKeys
-    data: data_lib.Batch  # on the device, shared by the seeds
-    anchors: Any  # DatasetAnchors [S] (+COCOA, precomputed) or None
+    data: data_lib.Batch  # on the device, shared by the seeds (several cells: their tasks' rows concatenated)
+    anchors: Any  # DatasetAnchors [S] (+COCOA, precomputed; several cells: [slots]) or None
+    layout: lanes.LaneLayout
+    lane_index: lanes.LaneIndex | None  # several cells: what sets their lanes apart; None: one cell
     epoch_fn: Callable
     run_eval: curve.Evaluator
     record: dict  # config.json: the config, the data's and the models' provenance, the devices
@@ -107,7 +113,8 @@ class RunState:
 
 @functools.lru_cache(maxsize=16)
 def _init_fn(algo: algos.Algorithm):
-    return jax.jit(jax.vmap(algo.init))
+    """``init(keys[L], cocoa_state[L], values[L])``: each lane's state under its own hyperparameter values."""
+    return jax.jit(jax.vmap(lambda k, cs, values: lanes.with_values(algo, values).init(k, cs)))
 
 
 def train(
@@ -156,12 +163,10 @@ def train(
 
 def _set_up(cfg: TrainConfig, workdir: pathlib.Path, clock: RunClock, progress: bool) -> tuple[Setup, Carry]:
     """Data, keys, the guarded run directory, the frozen models, the algorithm, its initial carry."""
-    raw, source = load_raw(cfg)
-    log.info("data: %s", source)
-    transitions, data_info = prepare_transitions(cfg, raw)
-    data_info["source"] = source
+    layout = lanes.LaneLayout.of(cfg)
+    raws, transitions, starts, sizes, data_info = _load_data(cfg, layout)
     obs_dim, act_dim = transitions.observations.shape[1], transitions.actions.shape[1]
-    placement = seed_sharding(cfg.num_seeds, enabled=cfg.shard_seeds)
+    placement = seed_sharding(cfg.num_lanes, enabled=cfg.shard_seeds)
     device_data = placement.replicated(data_lib.to_device(transitions))
     keys = RunKeys.of(cfg)
     algo_cfg = cfg.algo_config()
@@ -171,19 +176,25 @@ def _set_up(cfg: TrainConfig, workdir: pathlib.Path, clock: RunClock, progress: 
     )
     resume.check_resume_config(cfg, workdir, store, data_info["sha256"])
 
-    cocoa_state, cocoa_info = _frozen_models(cfg, raw, keys, store, placement, clock, progress)
+    slots, cocoa_info = _frozen_models(cfg, layout, raws, keys, store, clock, progress)
     algo = models.run_algorithm(cfg.algo, obs_dim, act_dim, algo_cfg, cfg.cocoa_pipeline.seeker if cfg.cocoa else None)
     if cfg.normalize_states:  # evaluation feeds raw observations
         algo = normalized_act(algo, data_info["state_mean"], data_info["state_std"])
-    carry = _initial_carry(cfg, algo, keys, cocoa_state, device_data, placement)
+    several = layout.num_cells > 1
+    index = placement.seeds(layout.index(starts, sizes)) if several else None
+    cocoa_state = slots if slots is None or not several else jax.tree.map(lambda x: x[layout.lane_slot()], slots)
+    cocoa_state = None if cocoa_state is None else placement.seeds(cocoa_state)
+    carry = _initial_carry(cfg, algo, keys, cocoa_state, device_data, placement, index)
     anchors = None
     if cfg.cocoa and cfg.precompute_anchors:
         log.info("precomputing the anchors of %d rows for %d seeds", device_data.observations.shape[0], cfg.num_seeds)
         t0 = time.perf_counter()
-        anchors = placement.seeds(models.dataset_anchors(algo.anchor_fn, cocoa_state, device_data, progress))
+        anchors = _anchors(
+            algo, cocoa_state if index is None else slots, device_data, layout, starts, sizes, placement, progress
+        )
         clock.add("anchors_s", time.perf_counter() - t0)
     record = {
-        "train": jsonable(cfg),
+        "train": cfg.record(),
         "algo": jsonable(algo_cfg),
         "data": data_info,
         "cocoa": cocoa_info,
@@ -200,39 +211,98 @@ def _set_up(cfg: TrainConfig, workdir: pathlib.Path, clock: RunClock, progress: 
         keys=keys,
         data=device_data,
         anchors=anchors,
-        epoch_fn=make_epoch_fn(algo, cfg.steps_per_epoch, cfg.batch_size, anchors is not None),
+        layout=layout,
+        lane_index=index,
+        epoch_fn=make_epoch_fn(algo, cfg.steps_per_epoch, cfg.batch_size, anchors is not None, several),
         run_eval=curve.Evaluator(cfg, data_lib.parse_task(cfg.task), algo),
         record=record,
     )
     return setup, carry
 
 
+def _load_data(cfg: TrainConfig, layout: lanes.LaneLayout):
+    """Each task's raw data and transitions, the transitions concatenated, each task's first row and row
+    count in them, and the data's record (several tasks: per task, with a fingerprint of their fingerprints)."""
+    raws, parts, infos = [], [], []
+    for t in range(len(layout.tasks)):
+        task_cfg = cfg.cell_config(layout.cell_task.index(t))
+        raw, source = load_raw(task_cfg)
+        log.info("data: %s", source)
+        transitions, info = prepare_transitions(task_cfg, raw)
+        raws.append(raw)
+        parts.append(transitions)
+        infos.append({**info, "source": source})
+    transitions, starts, sizes = lanes.concat_rows(parts)
+    if len(infos) == 1:
+        return raws, transitions, starts, sizes, infos[0]
+    info = {
+        "convention": infos[0]["convention"],
+        "transitions": int(sizes.sum()),
+        "sha256": hashlib.sha256("".join(i["sha256"] for i in infos).encode()).hexdigest(),
+        "tasks": dict(zip(layout.tasks, infos, strict=True)),
+    }
+    return raws, transitions, starts, sizes, info
+
+
+def _anchors(algo, slots, data, layout: lanes.LaneLayout, starts, sizes, placement: SeedSharding, progress: bool):
+    """The dataset anchors: ``[S]`` for one cell; for several, ``[slots, N_max]`` (each task's rows under
+    its seeds' models), shared by the lanes."""
+    if layout.num_cells == 1:  # ``slots``: the seeds' models, already placed
+        return placement.seeds(models.dataset_anchors(algo.anchor_fn, slots, data, progress))
+    s = layout.num_seeds
+    per_task = []
+    for t, (a, n) in enumerate(zip(starts, sizes, strict=True)):
+        rows = jax.tree.map(functools.partial(lambda x, lo, hi: x[lo:hi], lo=int(a), hi=int(a + n)), data)
+        task_models = jax.tree.map(functools.partial(lambda x, lo: x[lo : lo + s], lo=t * s), slots)
+        per_task.append(models.dataset_anchors(algo.anchor_fn, task_models, rows, progress))
+    return placement.replicated(lanes.slot_anchors(per_task))
+
+
 def _frozen_models(
     cfg: TrainConfig,
-    raw,
+    layout: lanes.LaneLayout,
+    raws: list,
     keys: RunKeys,
     store: CheckpointStore,
-    placement: SeedSharding,
     clock: RunClock,
     progress: bool,
 ):
-    """+COCOA or model-based: the seeds' frozen models (fitted, restored or reused) and their record;
-    otherwise (None, {})."""
+    """+COCOA or model-based: the frozen models of every (task, seed) slot (fitted, restored or reused; ``[S]``
+    for one task, task-major ``[T·S]`` for several, each task's under ``checkpoints/tasks/<task>``) and their
+    record; otherwise (None, {})."""
     if not cfg.needs_frozen_models:
         return None, {}
     t0 = time.perf_counter()
-    # Within a time budget, an ensemble is not started unless one as long as the longest so far still fits.
-    cocoa_state, info = models.cocoa_models(
-        cfg, raw, keys.cocoa, store, progress, lambda stage, longest_s: clock.past_budget(longest_s)
-    )
+    states, infos = [], {}
+    for t, (task, raw) in enumerate(zip(layout.tasks, raws, strict=True)):
+        task_store = store if len(layout.tasks) == 1 else CheckpointStore(store.directory / "tasks" / task)
+        # Within a time budget, an ensemble is not started unless one as long as the longest so far still fits.
+        state, infos[task] = models.cocoa_models(
+            cfg.cell_config(layout.cell_task.index(t)),
+            raw,
+            keys.cocoa,
+            task_store,
+            progress,
+            lambda stage, longest_s: clock.past_budget(longest_s),
+        )
+        states.append(state)
     clock.add("cocoa_fit_s", time.perf_counter() - t0)
-    return placement.seeds(cocoa_state), info
+    if len(states) == 1:
+        return states[0], infos[layout.tasks[0]]
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs), *states), {"tasks": infos}
 
 
 def _initial_carry(
-    cfg: TrainConfig, algo: algos.Algorithm, keys: RunKeys, cocoa_state, data, placement: SeedSharding
+    cfg: TrainConfig,
+    algo: algos.Algorithm,
+    keys: RunKeys,
+    cocoa_state,
+    data,
+    placement: SeedSharding,
+    index: lanes.LaneIndex | None,
 ) -> Carry:
-    agent = placement.seeds(_init_fn(algo)(keys.init, cocoa_state))
+    values = {} if index is None else index.values
+    agent = placement.seeds(_init_fn(algo)(keys.init, cocoa_state, values))
     one = jax.tree.map(lambda x: x[0], agent)
     buffer = init_buffer(algo, one, data)
     if buffer is None:
@@ -274,7 +344,7 @@ def _restore(setup: Setup, carry: Carry, clock: RunClock) -> RunState:
         log.info("resumed from epoch %d", clock.start_epoch)
     written_epoch = group.epochs[0] - 1 if group.epochs else clock.start_epoch
     run.held = [row for row in run.history if row["epoch"] > written_epoch]
-    run.logger = RunLogger(setup.workdir, cfg.num_seeds, resume_epoch=written_epoch)
+    run.logger = RunLogger(setup.workdir, cfg.num_lanes, resume_epoch=written_epoch)
     return run
 
 
@@ -313,7 +383,10 @@ def _one_epoch(setup: Setup, run: RunState, clock: RunClock, epoch: int) -> dict
     """One compiled epoch for every seed, then its snapshots, its log row and any curve group it fills."""
     cfg = setup.cfg
     t0 = time.perf_counter()
-    run.carry, metrics = setup.epoch_fn(run.carry, setup.data, setup.anchors, epoch_keys(setup.keys.train, epoch))
+    lane_args = () if setup.lane_index is None else (setup.lane_index,)
+    run.carry, metrics = setup.epoch_fn(
+        run.carry, setup.data, setup.anchors, epoch_keys(setup.keys.train, epoch), *lane_args
+    )
     metrics = jax.device_get(metrics)
     clock.add("compile_s" if epoch == clock.start_epoch + 1 else "train_s", time.perf_counter() - t0)
 
@@ -431,6 +504,8 @@ def _finish(setup: Setup, run: RunState, clock: RunClock) -> dict[str, Any]:
         **clock.summary(cfg.epochs, cfg.steps_per_epoch),
         "workdir": str(setup.workdir),
     }
+    if setup.lane_index is not None:
+        summary |= {"num_lanes": cfg.num_lanes, "cells": lanes.cell_summaries(summary, setup.layout, cfg)}
     atomic_write_json(setup.workdir / "summary.json", summary)
     plot_learning_curves(run.history, summary, setup.workdir / "learning_curve.png")
     return summary

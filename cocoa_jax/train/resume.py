@@ -17,7 +17,7 @@ from typing import Any
 
 import jax
 
-from cocoa_jax.run_io import CheckpointStore, atomic_write_json, config_diff, jsonable
+from cocoa_jax.run_io import CheckpointStore, atomic_write_json, config_diff
 from cocoa_jax.train.config import TrainConfig
 from cocoa_jax.train.models import NAMED_CHECKPOINTS
 
@@ -31,8 +31,9 @@ def check_resume_config(cfg: TrainConfig, workdir: pathlib.Path, store: Checkpoi
     A fresh run writes its TrainConfig and its data's sha256 to config.json at once, so even the COCOA
     models and ensembles saved before the first epoch are guarded."""
     config_path = workdir / "config.json"
-    current = jsonable(cfg)
-    started = store.latest_step() is not None or any((store.directory / name).exists() for name in NAMED_CHECKPOINTS)
+    current = cfg.record()
+    named = NAMED_CHECKPOINTS + ("tasks",)  # several cells: each task's models under checkpoints/tasks/
+    started = store.latest_step() is not None or any((store.directory / name).exists() for name in named)
     if not started:
         atomic_write_json(config_path, {"train": current, "data": {"sha256": data_sha256}})
         return

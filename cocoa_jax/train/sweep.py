@@ -7,11 +7,19 @@ cell, the full config, commit, card) and its ``metrics.jsonl`` (the learning cur
 the cells whose result exists. Cells of one task whose models would be the same (same data convention and
 reward scaling, seed and pipeline config) fit them once: later cells reuse the first fit
 (``TrainConfig.cocoa_models_from``).
+
+With ``lanes=True``, cells that one program can hold (same algorithm, variant, env and static settings;
+they may differ in task and in the algorithm's lane fields, ``cocoa_jax.train.lanes``) train side by side
+as one lane group in ``<workdir>/runs/<group>``; each cell's result is cut from the group's, and equals
+what the cell would give alone. A grid of hyperparameters (``cells(..., grid=...)``) makes one cell per
+value combination.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import itertools
 import json
 import logging
 import pathlib
@@ -24,7 +32,8 @@ from typing import Any
 from cocoa_jax import algos
 from cocoa_jax import data as data_lib
 from cocoa_jax.run_io import atomic_write_json, jsonable
-from cocoa_jax.train.config import TrainConfig
+from cocoa_jax.train import lanes
+from cocoa_jax.train.config import LaneCell, TrainConfig
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +54,9 @@ class Cell:
     algo: str
     variant: str  # "alone" | "cocoa"
     task: str
+    overrides: tuple[
+        tuple[str, Any], ...
+    ] = ()  # algorithm config fields of a grid point, e.g. (("penalty_coef", 0.5),)
 
     def __post_init__(self):
         if self.algo not in algos.ALGORITHMS:
@@ -54,12 +66,19 @@ class Cell:
 
     @property
     def name(self) -> str:
-        return f"{self.algo}-{self.variant}-{self.task}"
+        return f"{self.algo}-{self.variant}-{self.task}" + "".join(f"-{k}={v}" for k, v in self.overrides)
 
 
-def cells(algo_names: Iterable[str], variants: Iterable[str], tasks: Iterable[str]) -> list[Cell]:
-    """Every (algorithm, variant, task), in the order of work (see the module docstring)."""
-    out = [Cell(a, v, t) for a in algo_names for v in variants for t in tasks]
+def cells(
+    algo_names: Iterable[str],
+    variants: Iterable[str],
+    tasks: Iterable[str],
+    grid: dict[str, list] | None = None,
+) -> list[Cell]:
+    """Every (algorithm, variant, task[, grid point]), in the order of work (see the module docstring).
+    ``grid``: algorithm config fields and their values; one cell per combination."""
+    points = [tuple(zip(grid, vals, strict=True)) for vals in itertools.product(*grid.values())] if grid else [()]
+    out = [Cell(a, v, t, p) for a in algo_names for v in variants for t in tasks for p in points]
 
     def order(c: Cell):
         kind = data_lib.parse_task(c.task).kind
@@ -78,10 +97,40 @@ def cells(algo_names: Iterable[str], variants: Iterable[str], tasks: Iterable[st
 def cell_config(base: dict[str, Any], cell: Cell) -> TrainConfig:
     """The run of one cell: the shared TrainConfig fields ``base`` with the cell's algorithm, variant and
     task. Fields ``base`` leaves out (or sets to None) take the algorithm's defaults, e.g. its epochs."""
-    clash = {"algo", "cocoa", "task"} & set(base)
+    clash = {"algo", "cocoa", "task", "cells"} & set(base)
     if clash:
         raise ValueError(f"sweep base config sets {sorted(clash)}: those come from each cell")
-    return TrainConfig(**base, algo=cell.algo, cocoa=cell.variant == "cocoa", task=cell.task)
+    overrides = tuple(base.get("algo_overrides", ())) + cell.overrides
+    fields = {**base, "algo_overrides": overrides}
+    return TrainConfig(**fields, algo=cell.algo, cocoa=cell.variant == "cocoa", task=cell.task)
+
+
+def lane_groups(base: dict[str, Any], todo: list[Cell]) -> list[list[Cell]]:
+    """``todo`` packed into groups one program can train as lanes (``lanes.group_key``), in the order of
+    their first cell."""
+    groups: dict[tuple, list[Cell]] = {}
+    for cell in todo:
+        groups.setdefault(lanes.group_key(cell_config(base, cell)), []).append(cell)
+    return list(groups.values())
+
+
+def group_config(base: dict[str, Any], group: list[Cell]) -> TrainConfig:
+    """One program for the cells of ``group``: the first cell's config with every cell as lanes."""
+    first = cell_config(base, group[0])
+    if len(group) == 1:
+        return first
+    lane_cells = tuple(LaneCell(c.task, cell_config(base, c).algo_overrides) for c in group)
+    return dataclasses.replace(first, cells=lane_cells)
+
+
+def group_name(group: list[Cell]) -> str:
+    """A lane group's run directory: its algorithm, variant, env and a digest of its cells' names."""
+    if len(group) == 1:
+        return group[0].name
+    first = group[0]
+    digest = hashlib.sha256("\n".join(c.name for c in group).encode()).hexdigest()[:8]
+    env = data_lib.parse_task(first.task).env.name
+    return f"{first.algo}-{first.variant}-{env}-{len(group)}lanes-{digest}"
 
 
 def _models_key(cfg: TrainConfig) -> tuple:
@@ -152,17 +201,47 @@ class _Models:
 
 
 def _write_result(dest: pathlib.Path, run_dir: pathlib.Path, cell: Cell, cfg: TrainConfig, summary: dict) -> None:
-    """The cell's result: the curve first, then the summary, whose presence marks the cell done."""
+    """The cell's result: the curve first, then the summary, whose presence marks the cell done. A lane
+    group's cell gets its own lanes of the group's curve (``summary["lane_group"]["lanes"]``)."""
     dest.mkdir(parents=True, exist_ok=True)
     metrics = run_dir / "metrics.jsonl"
     if metrics.exists():
         tmp = dest / ".metrics.jsonl.tmp"
-        shutil.copyfile(metrics, tmp)
+        group = summary.get("lane_group")
+        if group is None:
+            shutil.copyfile(metrics, tmp)
+        else:
+            lo, hi = group["lanes"]
+            rows = [_lanes_of_row(json.loads(line), lo, hi) for line in metrics.read_text().splitlines()]
+            tmp.write_text("".join(json.dumps(r) + "\n" for r in rows))
         tmp.replace(dest / "metrics.jsonl")
     record = {k: v for k, v in summary.items() if k != "workdir"}  # no machine path in a result
-    record.update(cell=dataclasses.asdict(cell), variant=cell.variant, config=jsonable(cfg), run=f"runs/{cell.name}")
+    cell_record = {k: jsonable(v) for k, v in dataclasses.asdict(cell).items() if k != "overrides" or v}
+    record.update(cell=cell_record, variant=cell.variant, config=cfg.record(), run=f"runs/{run_dir.name}")
     record.update(_provenance())
     atomic_write_json(dest / "summary.json", record)
+
+
+def _lanes_of_row(row: dict, lo: int, hi: int) -> dict:
+    """A metrics.jsonl row of a lane group cut to lanes ``lo .. hi - 1``."""
+    out = dict(row)
+    out["metrics"] = {k: v[lo:hi] for k, v in row.get("metrics", {}).items()}
+    for key in ("score", "return"):
+        if key in row:
+            out[key] = row[key][lo:hi]
+    return out
+
+
+def _cell_summary(summary: dict, j: int, group: list[Cell]) -> dict:
+    """Cell ``j``'s summary from its lane group's: its lanes' scores, its task's data record, the group."""
+    if "cells" not in summary:
+        return summary
+    cell = summary["cells"][j]
+    out = {k: v for k, v in summary.items() if k not in ("cells", "num_lanes")}
+    out.update({k: v for k, v in cell.items() if k not in ("lanes", "algo_overrides")})
+    out["data"] = summary.get("data", {}).get("tasks", {}).get(cell["task"], summary.get("data"))
+    out["lane_group"] = {"run": group_name(group), "cells": [c.name for c in group], "lanes": cell["lanes"]}
+    return out
 
 
 def run_sweep(
@@ -173,10 +252,12 @@ def run_sweep(
     time_budget_s: float | None = None,
     progress: bool = True,
     train_fn: Callable[..., dict] | None = None,
+    lanes: bool = False,
 ) -> SweepOutcome:
     """Train the cells of ``todo`` in order (``base``: the TrainConfig fields they share, see
-    :func:`cell_config`), skipping those with a result; stop at the first cell the time budget interrupts
-    (it resumes on the next call). Returns the cells done now, skipped, and left."""
+    :func:`cell_config`), skipping those with a result; stop at the first run the time budget interrupts
+    (it resumes on the next call). ``lanes``: the cells left are packed into lane groups
+    (:func:`lane_groups`), one program each. Returns the cells done now, skipped, and left."""
     if train_fn is None:
         from cocoa_jax.train.loop import train as train_fn
     workdir = pathlib.Path(workdir).expanduser()
@@ -184,33 +265,34 @@ def run_sweep(
     start, models = time.monotonic(), _Models()
     for cell in todo:  # fits already on disk, from an earlier call
         models.add(cell_config(base, cell), runs / cell.name)
-    done, skipped, stopped = [], [], None
-    for i, cell in enumerate(todo, 1):
-        if (results / cell.name / "summary.json").exists():
-            skipped.append(cell.name)
-            continue
+    skipped = [c.name for c in todo if (results / c.name / "summary.json").exists()]
+    pending = [c for c in todo if c.name not in skipped]
+    # The cells of a group finish together, so a restart packs the cells left into the same groups.
+    groups = lane_groups(base, pending) if lanes else [[c] for c in pending]
+    done, stopped = [], None
+    for i, group in enumerate(groups, 1):
+        name = group_name(group)
         left = None if time_budget_s is None else time_budget_s - (time.monotonic() - start)
         if left is not None and left <= 0:
-            stopped = cell.name
+            stopped = name
             break
-        run_dir = runs / cell.name
-        cfg = cell_config(base, cell)
-        cfg = dataclasses.replace(cfg, cocoa_models_from=models.source_for(cfg, run_dir))
-        log.info(
-            "cell %d/%d: %s%s",
-            i,
-            len(todo),
-            cell.name,
-            f" (models from {cfg.cocoa_models_from})" * bool(cfg.cocoa_models_from),
-        )
+        run_dir = runs / name
+        cfg = group_config(base, group)
+        if len(group) == 1:
+            cfg = dataclasses.replace(cfg, cocoa_models_from=models.source_for(cfg, run_dir))
+        as_lanes = f" ({len(group)} cells as lanes: {', '.join(c.name for c in group)})" * (len(group) > 1)
+        models_from = f" (models from {cfg.cocoa_models_from})" * bool(cfg.cocoa_models_from)
+        log.info("run %d/%d: %s%s%s", i, len(groups), name, as_lanes, models_from)
         if progress:
-            print(f"[{i}/{len(todo)}] {cell.name}", flush=True)
+            print(f"[{i}/{len(groups)}] {name}{as_lanes}", flush=True)
         summary = train_fn(cfg, run_dir, progress=progress, time_budget_s=left)
-        models.add(cfg, run_dir)
+        if len(group) == 1:
+            models.add(cfg, run_dir)
         if not summary.get("complete"):
-            stopped = cell.name
+            stopped = name
             break
-        _write_result(results / cell.name, run_dir, cell, cfg, summary)
-        done.append(cell.name)
+        for j, cell in enumerate(group):
+            _write_result(results / cell.name, run_dir, cell, cell_config(base, cell), _cell_summary(summary, j, group))
+            done.append(cell.name)
     left_cells = [c.name for c in todo if not (results / c.name / "summary.json").exists()]
     return SweepOutcome(done, skipped, stopped, left_cells)

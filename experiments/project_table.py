@@ -1,0 +1,139 @@
+"""GPU-hours of COCOA's Table 1 (5 algorithms × alone/+COCOA × the 12 D4RL Gym tasks × S seeds) from
+measured throughput, at the paper's update counts (each algorithm's reference run length).
+
+    python -m experiments.project_table --bench=a.json,b.json [--lanes=lanes.json] [--seeds=4] [--out=p.json]
+
+Rates come from ``experiments.bench_train`` rows at ``--seeds`` seeds (the fastest row per algorithm and
+variant; model rollouts added from the row's ``rollout_s_per_1000_updates``) and, with ``--lanes``, from
+``experiments.bench_lanes`` rows (per-lane rates of a program of C cells, rollouts included). The cells
+are packed as ``sweep.lane_groups`` packs them (same algorithm, variant, env and static settings: MOPO's
+tasks of different h_r, or CQL+COCOA's medium-expert horizon, go apart). A group of k cells takes
+``updates / r`` with r the per-lane rate measured for the fewest cells ≥ k, else k one-cell runs in a row:
+both bound its time from above. IQL has no random-task entries in the paper (9 cells); evaluation and model
+fitting are not counted.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from absl import app, flags
+
+FLAGS = flags.FLAGS
+flags.DEFINE_list("bench", [], "experiments.bench_train JSON files")
+flags.DEFINE_list("lanes", [], "experiments.bench_lanes JSON files")
+flags.DEFINE_integer("seeds", 4, "seeds per cell")
+flags.DEFINE_list("algos", ["bc", "cql", "iql", "mopo", "mobile"], "algorithms of the table")
+flags.DEFINE_float("target_hours", 30.0, "the target, for the last line")
+flags.DEFINE_string("out", "", "write the projection as JSON here")
+
+AUTHORS_HOURS = 6900  # the authors' code at its measured updates/s (docs/results.md)
+
+
+def _rows(paths: list[str]) -> list[tuple[str, dict]]:
+    out = []
+    for p in paths:
+        record = json.loads(Path(p).read_text())
+        out += [(p, r) for r in record["rows"]]
+    return out
+
+
+def bench_rates(paths: list[str], seeds: int) -> dict[tuple[str, str], tuple[float, str]]:
+    """(algo, variant) -> (updates/s per seed with rollouts, source) of the fastest ``seeds``-seed row."""
+    best: dict[tuple[str, str], tuple[float, str]] = {}
+    for path, r in _rows(paths):
+        if r.get("seeds") != seeds or not r.get("updates_per_s_per_seed"):
+            continue
+        rate = r["updates_per_s_per_seed"]
+        if r.get("rollout_s_per_1000_updates"):
+            rate = 1.0 / (1.0 / rate + r["rollout_s_per_1000_updates"] / 1000.0)
+        key = (r["algo"], r["variant"])
+        source = f"{Path(path).name} ({r.get('precision')}, {r.get('compute_dtype')})"
+        if key not in best or rate > best[key][0]:
+            best[key] = (rate, source)
+    return best
+
+
+def lane_rates(paths: list[str], seeds: int) -> dict[tuple[str, str, int], tuple[float, str]]:
+    """(algo, variant, cells) -> (updates/s per lane, source)."""
+    out = {}
+    for path, r in _rows(paths):
+        if r.get("seeds") == seeds:
+            out[(r["algo"], r["variant"], r["cells"])] = (r["updates_per_s_per_lane"], Path(path).name)
+    return out
+
+
+def group_hours(algo, variant, k, updates, one, lanes) -> tuple[float, str]:
+    """Hours of a group of ``k`` cells (see the module docstring) and where its rate came from."""
+    measured = sorted(c for (a, v, c) in lanes if (a, v) == (algo, variant) and c >= k)
+    if k > 1 and measured:
+        rate, src = lanes[(algo, variant, measured[0])]
+        return updates / rate / 3600.0, f"{src}: {measured[0]} cells"
+    rate, src = one
+    return k * updates / rate / 3600.0, src
+
+
+def project(bench: list[str], lanes_paths: list[str], seeds: int, algo_names: list[str]) -> list[dict]:
+    from cocoa_jax import algos
+    from cocoa_jax.train import sweep
+
+    rates, lanes = bench_rates(bench, seeds), lane_rates(lanes_paths, seeds)
+    table = []
+    for algo in algo_names:
+        for variant in sweep.VARIANTS:
+            tasks = [t for t in sweep.D4RL12 if not (algo == "iql" and "random" in t)]
+            todo = sweep.cells([algo], [variant], tasks)
+            groups = sweep.lane_groups({"num_seeds": seeds}, todo)
+            updates = algos.run_defaults(algo).epochs_for(variant == "cocoa") * 1000
+            one = rates.get((algo, variant))
+            if one is None:
+                table.append({"algo": algo, "variant": variant, "cells": len(todo), "hours": None})
+                continue
+            parts = [group_hours(algo, variant, len(g), updates, one, lanes) for g in groups]
+            table.append(
+                {
+                    "algo": algo,
+                    "variant": variant,
+                    "cells": len(todo),
+                    "groups": [len(g) for g in groups],
+                    "updates_per_cell": updates,
+                    "one_cell_rate": round(one[0], 1),
+                    "sources": sorted({src for _, src in parts}),
+                    "hours": sum(h for h, _ in parts),
+                }
+            )
+    return table
+
+
+def main(argv):
+    del argv
+    if not FLAGS.bench:
+        raise app.UsageError("--bench: give at least one experiments.bench_train JSON file")
+    table = project(FLAGS.bench, FLAGS.lanes, FLAGS.seeds, FLAGS.algos)
+    print("| algorithm | variant | cells | lane groups | updates per cell | updates/s per seed, one cell | hours |")
+    print("|---|---|---|---|---|---|---|")
+    for r in table:
+        hours = "not measured" if r["hours"] is None else f"{r['hours']:.1f}"
+        groups = " + ".join(map(str, r.get("groups", []))) or "-"
+        print(
+            f"| {r['algo']} | {r['variant']} | {r['cells']} | {groups} | {r.get('updates_per_cell', '-')} | "
+            f"{r.get('one_cell_rate', '-')} | {hours} |"
+        )
+    for r in table:
+        if r.get("sources"):
+            print(f"  {r['algo']}-{r['variant']}: rates from {'; '.join(r['sources'])}")
+    known = [r["hours"] for r in table if r["hours"] is not None]
+    missing = [f"{r['algo']}-{r['variant']}" for r in table if r["hours"] is None]
+    total = sum(known)
+    print(f"\ntotal: {total:.1f} GPU-hours (target ≤ {FLAGS.target_hours:g}; the authors' code ≈ {AUTHORS_HOURS:,})")
+    if missing:
+        print(f"not counted (no {FLAGS.seeds}-seed row): {', '.join(missing)}")
+    if FLAGS.out:
+        from cocoa_jax.run_io import atomic_write_json
+
+        atomic_write_json(FLAGS.out, {"seeds": FLAGS.seeds, "rows": table, "total_hours": total, "missing": missing})
+
+
+if __name__ == "__main__":
+    app.run(main)

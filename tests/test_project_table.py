@@ -1,0 +1,38 @@
+"""experiments.project_table: GPU-hours from bench rows, packing the cells as the sweep packs lane groups."""
+
+import json
+
+import pytest
+
+from experiments import project_table
+
+
+def _write(path, rows):
+    path.write_text(json.dumps({"rows": rows}))
+    return str(path)
+
+
+def test_hours_follow_the_lane_groups_and_bound_unmeasured_groups_from_above(tmp_path):
+    bench = _write(
+        tmp_path / "bench.json",
+        [
+            {"algo": "iql", "variant": "alone", "seeds": 4, "updates_per_s_per_seed": 1000.0},
+            {"algo": "iql", "variant": "alone", "seeds": 4, "updates_per_s_per_seed": 500.0},  # slower: not used
+            {"algo": "iql", "variant": "alone", "seeds": 1, "updates_per_s_per_seed": 9000.0},  # other seed count
+            # a rollout of 0.25 s per 1,000 updates: 1 / (1/1000 + 0.25/1000) = 800 per second
+            {"algo": "mopo", "variant": "alone", "seeds": 4, "updates_per_s_per_seed": 1000.0,
+             "rollout_s_per_1000_updates": 0.25},
+        ],
+    )  # fmt: skip
+    lanes = _write(tmp_path / "lanes.json", [{"algo": "iql", "variant": "alone", "seeds": 4, "cells": 3,
+                                              "updates_per_s_per_lane": 800.0}])  # fmt: skip
+    rows = {(r["algo"], r["variant"]): r for r in project_table.project([bench], [lanes], 4, ["iql", "mopo"])}
+    iql = rows[("iql", "alone")]
+    # 9 tasks (no random ones for IQL), one group of 3 per env, 1M updates each at 800 per lane
+    assert iql["cells"] == 9 and iql["groups"] == [3, 3, 3] and iql["updates_per_cell"] == 1_000_000
+    assert iql["hours"] == pytest.approx(3 * 1e6 / 800 / 3600)
+    # no lane row for MOPO: each group's cells one after another at the one-cell rate, 3M updates each
+    mopo = rows[("mopo", "alone")]
+    assert mopo["one_cell_rate"] == 800.0 and sum(mopo["groups"]) == 12
+    assert mopo["hours"] == pytest.approx(12 * 3e6 / 800 / 3600)
+    assert rows[("iql", "cocoa")]["hours"] is None  # no row: not counted
