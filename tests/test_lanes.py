@@ -100,6 +100,7 @@ def test_iql_lanes_over_tasks_and_expectiles_equal_the_cells_alone(d4rl_dir, tmp
     assert summary["data"]["tasks"]["hopper-medium-replay-v2"]["transitions"] < summary["data"]["transitions"]
 
 
+@pytest.mark.slow  # ~40 s on one core: two tasks' COCOA pipelines, twice
 def test_bc_cocoa_lanes_fit_models_per_task_and_equal_the_cells_alone(d4rl_dir, tmp_path):
     net = NetConfig(cocoa=True, hidden_dims=(8,), tr_hidden_dims=(8,), embedding_dim=2)
     cells = [LaneCell(t, (("net", net),)) for t in ("hopper-medium-v2", "hopper-medium-replay-v2")]
