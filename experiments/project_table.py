@@ -81,7 +81,7 @@ def project(bench: list[str], lanes_paths: list[str], seeds: int, algo_names: li
     rates, lanes = bench_rates(bench, seeds), lane_rates(lanes_paths, seeds)
     table = []
     for algo in algo_names:
-        for variant in sweep.VARIANTS:
+        for variant in ("alone", "cocoa"):
             tasks = [t for t in sweep.D4RL12 if not (algo == "iql" and "random" in t)]
             todo = sweep.cells([algo], [variant], tasks)
             groups = sweep.lane_groups({"num_seeds": seeds}, todo)

@@ -18,7 +18,11 @@ from experiments import train as train_cli
 
 FLAGS = flags.FLAGS
 flags.DEFINE_list("algos", ["iql"], "Algorithms of the study.")
-flags.DEFINE_list("variants", ["alone", "cocoa"], "'alone' and/or 'cocoa'.")
+flags.DEFINE_list(
+    "variants",
+    ["alone", "cocoa"],
+    "'alone', 'cocoa' and/or 'cocoa_heuristic' (+COCOA without anchor seeking, the paper's ablation).",
+)
 flags.DEFINE_list("tasks", ["hopper-medium-v2"], "Task names, or 'd4rl12' for COCOA's 12 Gym-MuJoCo tasks.")
 flags.DEFINE_bool(
     "lanes",

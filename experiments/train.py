@@ -20,6 +20,13 @@ from experiments.xla_env import DEFAULT_COMPILATION_CACHE, use_compilation_cache
 FLAGS = flags.FLAGS
 flags.DEFINE_enum("algo", "iql", list(algos.ALGORITHMS), "Base algorithm.")
 flags.DEFINE_bool("cocoa", False, "Use COCOA (bilinear networks fed with anchor-seeking anchors).")
+flags.DEFINE_enum(
+    "anchor_mode",
+    "rollout",
+    ["rollout", "heuristic"],
+    "+COCOA's anchors: rollout (anchor seeking, the method) or heuristic (the ablation without anchor seeking, "
+    "COCOA paper Table 2; nothing is fitted).",
+)
 flags.DEFINE_string("task", "hopper-medium-v2", "D4RL-style task name: <env>-<dataset kind>-<version>.")
 flags.DEFINE_string("dataset", None, "An HDF5 file in D4RL layout to use instead of resolving --task.")
 flags.DEFINE_integer("dataset_size", None, "Transitions of a generated dataset (default: the recipe's).")
@@ -191,6 +198,7 @@ def build_config():
         algo=FLAGS.algo,
         task=FLAGS.task,
         cocoa=FLAGS.cocoa,
+        anchor_mode=FLAGS.anchor_mode,
         algo_overrides=tuple(sorted(overrides.items())),
         cocoa_models_from=FLAGS.cocoa_models_from,
         **run_fields(),

@@ -36,6 +36,9 @@ def test_cell_config_takes_each_algorithms_defaults():
     iql = sweep.cell_config(base, sweep.Cell("iql", "cocoa", "walker2d-medium-v2"))
     assert (bc.algo, bc.cocoa, bc.epochs, bc.num_seeds) == ("bc", False, 200, 2)
     assert (iql.algo, iql.cocoa, iql.task, iql.epochs) == ("iql", True, "walker2d-medium-v2", 1000)
+    ablation = sweep.cell_config(base, sweep.Cell("cql", "cocoa_heuristic", "hopper-medium-expert-v2"))
+    assert (ablation.cocoa, ablation.anchor_mode) == (True, "heuristic")  # +COCOA w/o anchor seeking
+    assert not sweep._needs_models(ablation)  # it fits nothing, so it takes no other run's models either
     with pytest.raises(ValueError, match=r"sets \['task'\]"):
         sweep.cell_config({"task": "x"}, sweep.Cell("bc", "alone", "hopper-medium-v2"))
 

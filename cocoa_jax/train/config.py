@@ -12,6 +12,10 @@ from cocoa_jax.cocoa.pipeline import CocoaPipelineConfig
 from cocoa_jax.run_io import jsonable
 
 EVAL_BACKENDS = ("auto", "mjx", "cpu")
+ANCHOR_MODES = ("rollout", "heuristic")
+# Fields added after runs were started: config.json records them only when they differ from their default,
+# so that those runs resume (their config.json lacks them).
+_LATER_FIELDS = {"cells": (), "anchor_mode": "rollout"}
 MODEL_BUFFER_FORMATS = ("rows", "replay")
 CPU_EVAL_GROUP = 10  # the automatic eval_group with the CPU evaluator, and its floor with MJX
 MJX_EVAL_BATCH = 1024  # episodes per MJX evaluation call the automatic eval_group aims for
@@ -84,13 +88,19 @@ class TrainConfig:
     # Several cells side by side as lanes of one program (cocoa_jax.train.lanes): lane c·S + s is seed s of
     # cells[c]. Empty: the one cell (task, algo_overrides). When set, task and algo_overrides are cells[0]'s.
     cells: tuple[LaneCell, ...] = ()
+    # +COCOA's anchors: "rollout" (anchor seeking, the method) or "heuristic" (the ablation "+COCOA w/o
+    # A.S.", COCOA paper Table 2: the candidate of N = 30 dataset states whose delta is nearest a dataset
+    # delta; cocoa_jax.cocoa.anchors). Heuristic anchors are random, so they are drawn per batch and per
+    # evaluation step, never precomputed; model-free algorithms only.
+    anchor_mode: str = "rollout"
 
     def record(self) -> dict[str, Any]:
         """The config as JSON (config.json's "train"); ``cells`` only when set, so that the runs started
         before the field existed resume."""
         out = jsonable(self)
-        if not self.cells:
-            del out["cells"]
+        for name, default in _LATER_FIELDS.items():
+            if getattr(self, name) == default:
+                del out[name]
         return out
 
     def cell_list(self) -> tuple[LaneCell, ...]:
@@ -109,14 +119,28 @@ class TrainConfig:
 
     @property
     def needs_frozen_models(self) -> bool:
-        """+COCOA (seeker and forward ensemble) or a model-based algorithm (its forward ensemble)."""
+        """+COCOA (seeker and forward ensemble; heuristic anchors: a pool of dataset states) or a model-based
+        algorithm (its forward ensemble)."""
         return self.cocoa or algos.run_defaults(self.algo).needs_dynamics
+
+    @property
+    def heuristic_anchors(self) -> bool:
+        return self.cocoa and self.anchor_mode == "heuristic"
 
     def __post_init__(self):
         if self.model_buffer_checkpoint not in MODEL_BUFFER_FORMATS:
             raise ValueError(
                 f"TrainConfig.model_buffer_checkpoint={self.model_buffer_checkpoint!r}: expected one of "
                 f"{MODEL_BUFFER_FORMATS}"
+            )
+        if self.anchor_mode not in ANCHOR_MODES:
+            raise ValueError(f"TrainConfig.anchor_mode={self.anchor_mode!r}: expected one of {ANCHOR_MODES}")
+        if self.anchor_mode == "heuristic" and self.cocoa_models_from is not None:
+            raise ValueError("TrainConfig.anchor_mode='heuristic' fits no models; cocoa_models_from does not apply")
+        if self.anchor_mode == "heuristic" and (not self.cocoa or algos.run_defaults(self.algo).needs_dynamics):
+            raise ValueError(
+                f"TrainConfig.anchor_mode='heuristic' is the +COCOA ablation of a model-free algorithm; got "
+                f"{self.algo}{'+COCOA' if self.cocoa else ' alone'}"
             )
         if self.eval_backend not in EVAL_BACKENDS:
             raise ValueError(f"TrainConfig.eval_backend={self.eval_backend!r}: expected one of {EVAL_BACKENDS}")

@@ -85,11 +85,13 @@ def stacked_policy(actors, pp: algos.PolicyParams) -> algos.PolicyParams:
 
 
 @functools.lru_cache(maxsize=16)
-def policy_apply(algo: algos.Algorithm):
-    """``(policy_params, obs, key | None) -> action``: the mean action when ``key`` is None."""
+def policy_apply(algo: algos.Algorithm, keyed_mean: bool = False):
+    """``(policy_params, obs, key | None) -> action``: the mean action when ``key`` is None; with
+    ``keyed_mean`` the mean action whatever the key, which goes on to the anchors (heuristic anchors are
+    drawn with it)."""
 
     def apply(pp, obs, key):
-        return algo.act(pp, obs, key, key is None)
+        return algo.act(pp, obs, key, keyed_mean or key is None)
 
     return apply
 
@@ -100,7 +102,9 @@ class Evaluator:
     processes, which stay up between the run's evaluations."""
 
     def __init__(self, cfg: TrainConfig, task: data_lib.Task, algo: algos.Algorithm):
-        self.cfg, self.task, self.apply = cfg, task, policy_apply(algo)
+        # Heuristic anchors need a key at every step: the evaluator hands one out (the action stays the mean).
+        self.keyed = cfg.heuristic_anchors
+        self.cfg, self.task, self.apply = cfg, task, policy_apply(algo, self.keyed)
         self.backend = cfg.resolved_backend(jax.default_backend())
         self._workers = None
         if self.backend == "mjx":
@@ -117,7 +121,9 @@ class Evaluator:
         if self.backend == "mjx":
             from cocoa_jax.evaluation import evaluate
 
-            res = evaluate(self._env, self.apply, pp, keys, self.cfg.eval_episodes, batch_ndim=2)
+            res = evaluate(
+                self._env, self.apply, pp, keys, self.cfg.eval_episodes, batch_ndim=2, deterministic=not self.keyed
+            )
             return np.asarray(res.returns), np.asarray(res.scores)
         from cocoa_jax.evaluation.cpu import IN_PROCESS_EPISODES, EnvWorkers, evaluate_cpu
 
@@ -132,6 +138,7 @@ class Evaluator:
             version=self.task.env_version,
             batch_ndim=2,
             workers=self._workers,
+            deterministic=not self.keyed,
         )
         return np.asarray(out["returns"]), np.asarray(out["scores"])
 

@@ -176,8 +176,13 @@ def _set_up(cfg: TrainConfig, workdir: pathlib.Path, clock: RunClock, progress: 
     )
     resume.check_resume_config(cfg, workdir, store, data_info["sha256"])
 
-    slots, cocoa_info = _frozen_models(cfg, layout, raws, keys, store, clock, progress)
-    algo = models.run_algorithm(cfg.algo, obs_dim, act_dim, algo_cfg, cfg.cocoa_pipeline.seeker if cfg.cocoa else None)
+    if cfg.heuristic_anchors:  # the ablation w/o anchor seeking: no models, a pool of dataset states
+        slots = models.heuristic_pools(transitions.observations, starts, sizes, keys.cocoa)
+        cocoa_info = {"anchor_mode": "heuristic", "pool_per_seed": int(slots.pool.shape[1])}
+    else:
+        slots, cocoa_info = _frozen_models(cfg, layout, raws, keys, store, clock, progress)
+    seeker = cfg.cocoa_pipeline.seeker if cfg.cocoa else None
+    algo = models.run_algorithm(cfg.algo, obs_dim, act_dim, algo_cfg, seeker, cfg.anchor_mode)
     if cfg.normalize_states:  # evaluation feeds raw observations
         algo = normalized_act(algo, data_info["state_mean"], data_info["state_std"])
     several = layout.num_cells > 1
@@ -186,7 +191,7 @@ def _set_up(cfg: TrainConfig, workdir: pathlib.Path, clock: RunClock, progress: 
     cocoa_state = None if cocoa_state is None else placement.seeds(cocoa_state)
     carry = _initial_carry(cfg, algo, keys, cocoa_state, device_data, placement, index)
     anchors = None
-    if cfg.cocoa and cfg.precompute_anchors:
+    if cfg.cocoa and cfg.precompute_anchors and not cfg.heuristic_anchors:  # heuristic ones are random
         log.info("precomputing the anchors of %d rows for %d seeds", device_data.observations.shape[0], cfg.num_seeds)
         t0 = time.perf_counter()
         anchors = _anchors(

@@ -19,12 +19,20 @@ import shutil
 from collections.abc import Callable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from cocoa_jax import algos
 from cocoa_jax import data as data_lib
 from cocoa_jax.cocoa.anchor_seeker import SeekerConfig
-from cocoa_jax.cocoa.anchors import DatasetAnchors, seeds_dataset_anchors, seeds_dataset_anchors_calls
+from cocoa_jax.cocoa.anchors import (
+    AnchorConfig,
+    DatasetAnchors,
+    HeuristicAnchorState,
+    make_anchor_fn,
+    seeds_dataset_anchors,
+    seeds_dataset_anchors_calls,
+)
 from cocoa_jax.cocoa.pipeline import ENSEMBLE_STAGES, cocoa_state_template, fit_cocoa
 from cocoa_jax.run_io import CheckpointStore, config_diff, jsonable
 from cocoa_jax.train.config import TrainConfig
@@ -41,14 +49,41 @@ NAMED_CHECKPOINTS = ("cocoa_models",) + tuple(COCOA_STAGE_PREFIX + stage for sta
 
 @functools.lru_cache(maxsize=16)
 def run_algorithm(
-    name: str, obs_dim: int, act_dim: int, config: algos.AlgoConfig, seeker: SeekerConfig | None = None
+    name: str,
+    obs_dim: int,
+    act_dim: int,
+    config: algos.AlgoConfig,
+    seeker: SeekerConfig | None = None,
+    anchor_mode: str = "rollout",
 ) -> algos.Algorithm:
     """One Algorithm (and so one set of compiled programs) per configuration and process.
 
     ``seeker``: for +COCOA, the anchor seeker the pipeline trains (its network must match the fitted
-    parameters); None: alone."""
-    anchor_fn = None if seeker is None else algos.default_anchor_fn(config, act_dim, seeker=seeker.network(act_dim))
+    parameters); None: alone. ``anchor_mode="heuristic"``: +COCOA's ablation without anchor seeking (its
+    frozen state is a pool of dataset states, :func:`heuristic_pools`)."""
+    if config.cocoa and anchor_mode == "heuristic":
+        anchor_fn = make_anchor_fn(AnchorConfig(mode="heuristic"))
+    else:
+        anchor_fn = None if seeker is None else algos.default_anchor_fn(config, act_dim, seeker=seeker.network(act_dim))
     return algos.make_algorithm(name, obs_dim, act_dim, config=config, anchor_fn=anchor_fn)
+
+
+HEURISTIC_POOL = 50_000  # dataset states per seed that heuristic anchors draw their candidates and deltas from
+
+
+def heuristic_pools(observations: np.ndarray, starts, sizes, keys: jax.Array, pool: int = HEURISTIC_POOL):
+    """``HeuristicAnchorState`` per (task, seed) slot, task-major: each seed's fixed random subset of
+    ``min(pool, smallest task)`` distinct states of its task (``keys`` [S]: the seeds' COCOA keys). The paper
+    draws the N = 30 candidates and delta states of each call from the whole dataset; a subset of 50,000
+    keeps the snapshots' frozen state small (it travels with every evaluated actor) and, at 30 draws a
+    call, is statistically the same pool."""
+    n = int(min(pool, *sizes))
+    per_slot = []
+    for start, size in zip(starts, sizes, strict=True):
+        rows = jnp.asarray(observations[int(start) : int(start + size)])
+        pick = jax.vmap(lambda k, size=int(size): jax.random.choice(k, size, (n,), replace=False))(keys)
+        per_slot.append(rows[pick])
+    return HeuristicAnchorState(pool=jnp.concatenate(per_slot))
 
 
 class StageCheckpoints:

@@ -42,7 +42,8 @@ D4RL12 = tuple(
     for kind in ("random", "medium", "medium-replay", "medium-expert")
     for env in ("halfcheetah", "hopper", "walker2d")
 )
-VARIANTS = ("alone", "cocoa")
+# "cocoa_heuristic": +COCOA without anchor seeking (heuristic anchors), the paper's ablation (Table 2)
+VARIANTS = ("alone", "cocoa", "cocoa_heuristic")
 # Order of work: the datasets most results are compared on first, the cheap algorithms before the
 # expensive, CQL+COCOA (the slowest update) last.
 _KIND_ORDER = ("medium", "medium-expert", "medium-replay", "random", "expert")
@@ -82,7 +83,7 @@ def cells(
 
     def order(c: Cell):
         kind = data_lib.parse_task(c.task).kind
-        slowest = c.algo == "cql" and c.variant == "cocoa"
+        slowest = c.algo == "cql" and c.variant != "alone"
         return (
             slowest,
             _KIND_ORDER.index(kind) if kind in _KIND_ORDER else len(_KIND_ORDER),
@@ -97,12 +98,13 @@ def cells(
 def cell_config(base: dict[str, Any], cell: Cell) -> TrainConfig:
     """The run of one cell: the shared TrainConfig fields ``base`` with the cell's algorithm, variant and
     task. Fields ``base`` leaves out (or sets to None) take the algorithm's defaults, e.g. its epochs."""
-    clash = {"algo", "cocoa", "task", "cells"} & set(base)
+    clash = {"algo", "cocoa", "task", "cells", "anchor_mode"} & set(base)
     if clash:
         raise ValueError(f"sweep base config sets {sorted(clash)}: those come from each cell")
     overrides = tuple(base.get("algo_overrides", ())) + cell.overrides
     fields = {**base, "algo_overrides": overrides}
-    return TrainConfig(**fields, algo=cell.algo, cocoa=cell.variant == "cocoa", task=cell.task)
+    anchor_mode = "heuristic" if cell.variant == "cocoa_heuristic" else "rollout"
+    return TrainConfig(**fields, algo=cell.algo, cocoa=cell.variant != "alone", anchor_mode=anchor_mode, task=cell.task)
 
 
 def lane_groups(base: dict[str, Any], todo: list[Cell]) -> list[list[Cell]]:
@@ -141,7 +143,8 @@ def _models_key(cfg: TrainConfig) -> tuple:
 
 
 def _needs_models(cfg: TrainConfig) -> bool:
-    return cfg.cocoa or algos.run_defaults(cfg.algo).needs_dynamics
+    """+COCOA (not its heuristic-anchor ablation, which fits nothing) or a model-based algorithm."""
+    return (cfg.cocoa and not cfg.heuristic_anchors) or algos.run_defaults(cfg.algo).needs_dynamics
 
 
 def _fitted(run_dir: pathlib.Path) -> bool:
