@@ -15,18 +15,9 @@ fitting are not counted.
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
-
-from absl import app, flags
-
-FLAGS = flags.FLAGS
-flags.DEFINE_list("bench", [], "experiments.bench_train JSON files")
-flags.DEFINE_list("lanes", [], "experiments.bench_lanes JSON files")
-flags.DEFINE_integer("seeds", 4, "seeds per cell")
-flags.DEFINE_list("algos", ["bc", "cql", "iql", "mopo", "mobile"], "algorithms of the table")
-flags.DEFINE_float("target_hours", 30.0, "the target, for the last line")
-flags.DEFINE_string("out", "", "write the projection as JSON here")
 
 AUTHORS_HOURS = 6900  # the authors' code at its measured updates/s (docs/results.md)
 
@@ -106,11 +97,17 @@ def project(bench: list[str], lanes_paths: list[str], seeds: int, algo_names: li
     return table
 
 
-def main(argv):
-    del argv
-    if not FLAGS.bench:
-        raise app.UsageError("--bench: give at least one experiments.bench_train JSON file")
-    table = project(FLAGS.bench, FLAGS.lanes, FLAGS.seeds, FLAGS.algos)
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description="GPU-hours of COCOA's Table 1 from measured throughput.")
+    p.add_argument("--bench", required=True, help="experiments.bench_train JSON files, comma-separated")
+    p.add_argument("--lanes", default="", help="experiments.bench_lanes JSON files, comma-separated")
+    p.add_argument("--seeds", type=int, default=4, help="seeds per cell")
+    p.add_argument("--algos", default="bc,cql,iql,mopo,mobile", help="algorithms of the table")
+    p.add_argument("--target_hours", type=float, default=30.0, help="the target, for the last line")
+    p.add_argument("--out", default="", help="write the projection as JSON here")
+    a = p.parse_args(argv)
+    split = lambda v: [x for x in v.split(",") if x]  # noqa: E731
+    table = project(split(a.bench), split(a.lanes), a.seeds, split(a.algos))
     print("| algorithm | variant | cells | lane groups | updates per cell | updates/s per seed, one cell | hours |")
     print("|---|---|---|---|---|---|---|")
     for r in table:
@@ -126,14 +123,15 @@ def main(argv):
     known = [r["hours"] for r in table if r["hours"] is not None]
     missing = [f"{r['algo']}-{r['variant']}" for r in table if r["hours"] is None]
     total = sum(known)
-    print(f"\ntotal: {total:.1f} GPU-hours (target ≤ {FLAGS.target_hours:g}; the authors' code ≈ {AUTHORS_HOURS:,})")
+    print(f"\ntotal: {total:.1f} GPU-hours (target ≤ {a.target_hours:g}; the authors' code ≈ {AUTHORS_HOURS:,})")
     if missing:
-        print(f"not counted (no {FLAGS.seeds}-seed row): {', '.join(missing)}")
-    if FLAGS.out:
+        print(f"not counted (no {a.seeds}-seed row): {', '.join(missing)}")
+    if a.out:
         from cocoa_jax.run_io import atomic_write_json
 
-        atomic_write_json(FLAGS.out, {"seeds": FLAGS.seeds, "rows": table, "total_hours": total, "missing": missing})
+        atomic_write_json(a.out, {"seeds": a.seeds, "rows": table, "total_hours": total, "missing": missing})
+    return 0
 
 
 if __name__ == "__main__":
-    app.run(main)
+    raise SystemExit(main())

@@ -110,6 +110,7 @@ def test_bc_cocoa_lanes_fit_models_per_task_and_equal_the_cells_alone(d4rl_dir, 
     assert sorted(p.name for p in tasks.iterdir()) == ["hopper-medium-replay-v2", "hopper-medium-v2"]
 
 
+@pytest.mark.slow  # ~35 s on one core: a forward ensemble and rollouts, for the group and each cell
 def test_mopo_lanes_trace_the_penalty_through_the_rollouts(d4rl_dir, tmp_path):
     over = (
         ("net", NetConfig(hidden_dims=(8,))),

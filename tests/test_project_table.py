@@ -36,3 +36,13 @@ def test_hours_follow_the_lane_groups_and_bound_unmeasured_groups_from_above(tmp
     assert mopo["one_cell_rate"] == 800.0 and sum(mopo["groups"]) == 12
     assert mopo["hours"] == pytest.approx(12 * 3e6 / 800 / 3600)
     assert rows[("iql", "cocoa")]["hours"] is None  # no row: not counted
+
+
+def test_the_command_prints_the_table_and_writes_its_json(tmp_path, capsys):
+    bench = _write(
+        tmp_path / "b.json", [{"algo": "iql", "variant": "alone", "seeds": 4, "updates_per_s_per_seed": 1e3}]
+    )
+    assert project_table.main([f"--bench={bench}", "--algos=iql", f"--out={tmp_path / 'p.json'}"]) == 0
+    out = capsys.readouterr().out
+    assert "| iql | alone | 9 | 3 + 3 + 3 | 1000000 | 1000.0 | 2.5 |" in out and "not counted" in out
+    assert json.loads((tmp_path / "p.json").read_text())["total_hours"] == pytest.approx(9e6 / 1e3 / 3600)
