@@ -11,6 +11,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 
 
+@pytest.mark.slow  # a benchmark script's smoke run (~15 s); the lane program itself: tests/test_lanes.py
 def test_rows_per_cell_count_with_the_one_cell_baseline(tmp_path):
     out = tmp_path / "lanes.json"
     cmd = [sys.executable, "-m", "experiments.bench_lanes", "--tiny", "--algos=iql", "--variants=alone"]
