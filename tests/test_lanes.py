@@ -145,6 +145,9 @@ def test_cells_that_one_program_cannot_hold_are_refused(d4rl_dir):
     assert group_key(mopo[0]) != group_key(mopo[1])
     iql = [TrainConfig(algo="iql", task=t) for t in ("hopper-medium-v2", "hopper-medium-replay-v2")]
     assert group_key(iql[0]) == group_key(iql[1])
+    # +COCOA and its ablation without anchor seeking are other runs, not lanes of one
+    cocoa = [TrainConfig(algo="cql", cocoa=True, anchor_mode=m) for m in ("rollout", "heuristic")]
+    assert group_key(cocoa[0]) != group_key(cocoa[1])
 
 
 def test_a_killed_lane_group_resumes_to_the_uninterrupted_run(d4rl_dir, tmp_path):

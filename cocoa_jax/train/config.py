@@ -95,8 +95,8 @@ class TrainConfig:
     anchor_mode: str = "rollout"
 
     def record(self) -> dict[str, Any]:
-        """The config as JSON (config.json's "train"); ``cells`` only when set, so that the runs started
-        before the field existed resume."""
+        """The config as JSON (config.json's "train"); the fields of ``_LATER_FIELDS`` only when they differ
+        from their defaults, so that the runs started before those fields existed resume."""
         out = jsonable(self)
         for name, default in _LATER_FIELDS.items():
             if getattr(self, name) == default:

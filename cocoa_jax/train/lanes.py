@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 from typing import Any
 
 import jax
@@ -127,12 +128,14 @@ class LaneLayout:
 
 
 def group_key(cfg: TrainConfig) -> tuple:
-    """Cells with equal keys can share one program: the same algorithm config once the lane fields are
-    set aside, and the same env."""
+    """Cells with equal keys can share one program: the same run settings but for the task and the
+    algorithm overrides (e.g. the variant and its anchor mode), the same env, and the same algorithm
+    config once the lane fields are set aside."""
     config = cfg.algo_config()
     fields = set(algos.lane_fields(cfg.algo))
     static = tuple((f.name, getattr(config, f.name)) for f in dataclasses.fields(config) if f.name not in fields)
-    return (cfg.algo, cfg.cocoa, data_lib.parse_task(cfg.task).env.name, static)
+    run = {k: v for k, v in cfg.record().items() if k not in ("task", "algo_overrides")}
+    return (json.dumps(run, sort_keys=True), data_lib.parse_task(cfg.task).env.name, static)
 
 
 def with_values(algo: algos.Algorithm, values: dict[str, Any]) -> algos.Algorithm:
