@@ -35,6 +35,27 @@ def write_tiny_hopper(path, reward_shift=0.0, rows=600):
     return path
 
 
+# The TrainConfig fields of a two-seed, two-epoch CPU run on tiny data, which trainer tests start from.
+TINY_RUN = dict(
+    num_seeds=2,
+    epochs=2,
+    steps_per_epoch=5,
+    batch_size=16,
+    eval_episodes=2,
+    eval_every=1,
+    last_k=1,
+    eval_backend="cpu",
+)
+
+
+def write_hopper_tasks(directory):
+    """hopper-medium-v2 (600 rows) and hopper-medium-replay-v2 (400 rows, other rewards) as D4RL files in
+    ``directory``: what a run finds by task name with ``$D4RL_DATASET_DIR`` set to it."""
+    write_tiny_hopper(directory / "hopper_medium-v2.hdf5")
+    write_tiny_hopper(directory / "hopper_medium_replay-v2.hdf5", reward_shift=3.0, rows=400)
+    return directory
+
+
 def log_rows(workdir):
     """The rows of a run's ``metrics.jsonl``, one dict per logged epoch."""
     return [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]

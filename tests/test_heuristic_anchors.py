@@ -9,26 +9,20 @@ import pytest
 from cocoa_jax.networks import NetConfig
 from cocoa_jax.train import TrainConfig, train
 from cocoa_jax.train.models import heuristic_pools
-from tests.helpers import log_rows, write_tiny_hopper
+from tests.helpers import TINY_RUN, log_rows, write_tiny_hopper
 
 NET = NetConfig(cocoa=True, hidden_dims=(8,), tr_hidden_dims=(8,), embedding_dim=2)
 
 
 def _cfg(path, **kw):
     base = dict(
+        TINY_RUN,
         algo="bc",
         task="hopper-medium-v2",
         cocoa=True,
         anchor_mode="heuristic",
-        num_seeds=2,
         epochs=3,
-        steps_per_epoch=5,
-        batch_size=16,
-        eval_episodes=2,
-        eval_every=1,
-        last_k=1,
         checkpoint_every=1,
-        eval_backend="cpu",
         dataset=str(path),
         algo_overrides=(("net", NET),),
     )

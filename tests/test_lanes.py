@@ -12,7 +12,7 @@ from cocoa_jax.networks import NetConfig
 from cocoa_jax.train import TrainConfig, train
 from cocoa_jax.train.config import LaneCell
 from cocoa_jax.train.lanes import LaneLayout, group_key
-from tests.helpers import final_states, log_rows, write_tiny_hopper
+from tests.helpers import TINY_RUN, final_states, log_rows, write_hopper_tasks
 
 TINY_IQL = ("net", NetConfig(hidden_dims=(16, 16), init="orthogonal"))
 PIPELINE = CocoaPipelineConfig(
@@ -29,25 +29,12 @@ TOL = dict(rtol=2e-5, atol=1e-6)
 @pytest.fixture()
 def d4rl_dir(tmp_path, monkeypatch):
     """Two hopper datasets of different sizes and rewards, found by task name."""
-    write_tiny_hopper(tmp_path / "hopper_medium-v2.hdf5")
-    write_tiny_hopper(tmp_path / "hopper_medium_replay-v2.hdf5", reward_shift=3.0, rows=400)
-    monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path))
+    monkeypatch.setenv("D4RL_DATASET_DIR", str(write_hopper_tasks(tmp_path)))
     return tmp_path
 
 
 def _base(**kw):
-    base = dict(
-        algo="iql",
-        num_seeds=2,
-        epochs=2,
-        steps_per_epoch=5,
-        batch_size=16,
-        eval_episodes=2,
-        eval_every=1,
-        last_k=1,
-        eval_backend="cpu",
-    )
-    return {**base, **kw}
+    return {**TINY_RUN, "algo": "iql", **kw}
 
 
 def _grouped(cells: list[LaneCell], **kw) -> TrainConfig:

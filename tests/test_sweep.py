@@ -9,7 +9,7 @@ import pytest
 from cocoa_jax.networks import NetConfig
 from cocoa_jax.train import sweep
 from experiments import paper_table
-from tests.helpers import write_tiny_hopper
+from tests.helpers import TINY_RUN, write_hopper_tasks, write_tiny_hopper
 
 
 def test_order_of_work_and_bad_cells():
@@ -120,17 +120,7 @@ def test_models_reused_by_a_later_cell_of_the_same_data(tmp_path):
 def test_a_real_two_cell_study_feeds_the_table(tmp_path):
     data = write_tiny_hopper(tmp_path / "hopper_medium-v2.hdf5")
     base = dict(
-        num_seeds=2,
-        epochs=2,
-        steps_per_epoch=5,
-        batch_size=16,
-        eval_episodes=2,
-        eval_every=1,
-        last_k=1,
-        checkpoint_every=1,
-        eval_backend="cpu",
-        dataset=str(data),
-        algo_overrides=(("net", NetConfig(hidden_dims=(16, 16))),),
+        TINY_RUN, checkpoint_every=1, dataset=str(data), algo_overrides=(("net", NetConfig(hidden_dims=(16, 16))),)
     )
     todo = sweep.cells(["bc", "iql"], ["alone"], ["hopper-medium-v2"])
     out = sweep.run_sweep(base, todo, tmp_path / "study", progress=False)
@@ -142,22 +132,9 @@ def test_a_real_two_cell_study_feeds_the_table(tmp_path):
 
 
 def test_a_lane_study_packs_cells_into_one_program_and_cuts_each_cells_result(tmp_path, monkeypatch):
-    d4rl = tmp_path / "d4rl"
-    d4rl.mkdir()
-    write_tiny_hopper(d4rl / "hopper_medium-v2.hdf5")
-    write_tiny_hopper(d4rl / "hopper_medium_replay-v2.hdf5", reward_shift=3.0, rows=400)
-    monkeypatch.setenv("D4RL_DATASET_DIR", str(d4rl))
-    base = dict(
-        num_seeds=2,
-        epochs=2,
-        steps_per_epoch=5,
-        batch_size=16,
-        eval_episodes=2,
-        eval_every=1,
-        last_k=1,
-        eval_backend="cpu",
-        algo_overrides=(("net", NetConfig(hidden_dims=(16, 16))),),
-    )
+    (tmp_path / "d4rl").mkdir()
+    monkeypatch.setenv("D4RL_DATASET_DIR", str(write_hopper_tasks(tmp_path / "d4rl")))
+    base = dict(TINY_RUN, algo_overrides=(("net", NetConfig(hidden_dims=(16, 16))),))
     tasks = ["hopper-medium-v2", "hopper-medium-replay-v2"]
     todo = sweep.cells(["iql"], ["alone"], tasks, grid={"expectile": [0.7, 0.9]})
     names = [c.name for c in todo]
