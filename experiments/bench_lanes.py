@@ -148,8 +148,13 @@ def main(argv):
                     f"{row['updates_per_s_aggregate']:11.1f} in all, x{row.get('aggregate_gain_over_one_cell', 1.0)}",
                     flush=True,
                 )
-    dev = jax.devices()[0]
+                _write(rows)
+
+
+def _write(rows):
+    """Rewrites the JSON after every row, so a run stopped early keeps the rows it measured."""
     if FLAGS.out:
+        dev = jax.devices()[0]
         record = {"device": f"{dev.platform} {dev.device_kind}", "precision": FLAGS.precision, "rows": rows}
         atomic_write_json(FLAGS.out, record)
 
