@@ -8,15 +8,18 @@ z_t = Σ_{k<d} f̂_{t·d+k} ĝ_{t·d+k}. The LayerNorm statistics come from the 
 with w̄ = W1/N, b̄ = mean(b), W_c = W − w̄1ᵀ, b_c = b − b̄, G = W_cW_cᵀ/N, c = W_cb_c/N, s = |b_c|²/N. Centring W
 first keeps the variance free of the E[y²] − μ² cancellation. The custom VJP keeps only per-row quantities
 (h, μ, ρ) and the parameters as residuals and recomputes y in the backward, so no [rows, N] tensor is stored
-between the passes. The backward is the closed form of LayerNorm's VJP composed with the segment product:
-dŷ_f = dz_N∘ĝ, dx̂ = γ∘dŷ, dy = ρ(dx̂ − mean(dx̂) − x̂·mean(dx̂∘x̂)), then dh = dy Wᵀ, dW = hᵀdy, db = Σ_r dy.
+between the passes. The backward is the closed form of LayerNorm's VJP composed with the segment product,
+dŷ_f = dz_N∘ĝ, dx̂ = γ∘dŷ, dy = ρ(dx̂ − mean(dx̂) − x̂·mean(dx̂∘x̂)), dh = dy Wᵀ, dW = hᵀdy, db = Σ_r dy,
+rearranged so that the sums over the rows come out of GEMMs (:func:`_bwd`): reductions of [rows, N]
+tensors were most of the profiled update's time, and a GEMM sums over the rows on the tensor cores.
 
 Arrays are stacked over the two nets (axis 0: 0 = f, 1 = g), as the block stores its parameters.
 
-With bfloat16 activations (``compute_dtype=bfloat16``) the three GEMMs (y, dh, dW) take bf16 operands: the
-kernel is rounded to bf16 once, y and dh come out in bf16, dW in float32; the statistics, LayerNorm,
-product and the parameter gradients are float32, with G, c, w̄ built from the same bf16-rounded kernel the
-GEMM uses, so that μ and var are those of the y it computes.
+With bfloat16 activations (``compute_dtype=bfloat16``) the [rows, N] GEMMs (y, and in the backward y again,
+[ρh | ρ | 1]ᵀ e and e (W∘γ)ᵀ) take bf16 operands: the kernel is rounded to bf16 once, y and e are bf16, the
+backward's GEMMs accumulate into float32; the statistics, LayerNorm, product and the parameter gradients
+are float32, with G, c, w̄ built from the same bf16-rounded kernel the GEMM uses, so that μ and var are
+those of the y it computes.
 """
 
 from __future__ import annotations
@@ -39,17 +42,23 @@ def head_dtype(*arrays: Array) -> jnp.dtype:
     return dt
 
 
-def ln_stats(h: Array, kernel: Array, bias: Array, eps: float) -> tuple[Array, Array]:
-    """(μ, ρ) of LayerNorm over y = h W + b, from h [2, R, K], W [2, K, N], b [2, N]; each [2, R]."""
+def _centred(kernel: Array, bias: Array):
+    """w̄ [2, K], W_c = W − w̄1ᵀ [2, K, N], b_c = b − b̄ [2, N], G = W_cW_cᵀ/N [2, K, K], c = W_cb_c/N [2, K] and
+    s = |b_c|²/N [2]: with them y − μ = hW_c + b_c and var = hᵀGh + 2hᵀc + s, row by row."""
     n = kernel.shape[-1]
-    w_bar = kernel.mean(-1)  # [2, K]
-    b_bar = bias.mean(-1)  # [2]
+    w_bar = kernel.mean(-1)
     w_c = kernel - w_bar[..., None]
-    b_c = bias - b_bar[..., None]
+    b_c = bias - bias.mean(-1)[..., None]
     gram = jnp.einsum("skn,sjn->skj", w_c, w_c) / n
     c = jnp.einsum("skn,sn->sk", w_c, b_c) / n
     s = jnp.sum(b_c * b_c, axis=-1) / n
-    mu = jnp.einsum("srk,sk->sr", h, w_bar) + b_bar[:, None]
+    return w_bar, w_c, b_c, gram, c, s
+
+
+def ln_stats(h: Array, kernel: Array, bias: Array, eps: float) -> tuple[Array, Array]:
+    """(μ, ρ) of LayerNorm over y = h W + b, from h [2, R, K], W [2, K, N], b [2, N]; each [2, R]."""
+    w_bar, _, _, gram, c, s = _centred(kernel, bias)
+    mu = jnp.einsum("srk,sk->sr", h, w_bar) + bias.mean(-1)[:, None]
     quad = jnp.sum(jnp.einsum("srk,skj->srj", h, gram) * h, axis=-1)
     var = quad + 2.0 * jnp.einsum("srk,sk->sr", h, c) + s[:, None]
     # The form is PSD ([h, 1] against [W_c; b_c]); the clamp only guards against rounding below zero.
@@ -111,25 +120,41 @@ def _row_terms(h, k_gemm, bias, scale, beta, mu, rho, z, dz, d):
 
 
 def _bwd(d, eps, res, dz):
-    """One pass over the recomputed N-wide tensors: dy for both nets, with the column sums for dγ, dβ and db
-    beside it; a1, a2 come from :func:`_row_terms`. Then dh = dy Wᵀ and dW = hᵀdy."""
+    """The N-wide work of the backward is one elementwise pass and three GEMMs per net, with no reduction
+    over an N-wide tensor. The pass forms e = dz_N∘ĝ (f's cotangent of f̂; g's is dz_N∘f̂) from the
+    recomputed y. With x̂ = ρ(hW_c + b_c) and dy = ρ(γ∘e − a1 − a2 x̂) (a1, a2 from :func:`_row_terms`),
+    every gradient follows from E = [ρh | ρ | 1]ᵀ e ([K + 2, N], one GEMM) and the GEMM e (W∘γ)ᵀ:
+
+        dβ = 1ᵀe,   dγ = Σ_k W_c∘(ρh)ᵀe + b_c∘ρᵀe,   dW = γ∘(ρh)ᵀe − hᵀ(ρa1)1ᵀ − (hᵀDh)W_c − (hᵀD1)b_cᵀ,
+        db = γ∘ρᵀe − Σρa1 − (1ᵀDh)W_c − (1ᵀD1)b_c,   dh = ρ∘(e(W∘γ)ᵀ) − ρa1(Nw̄)ᵀ − Dh·NG − D·Nc,
+
+    D = diag(ρ²a2); the rest are [R, K] and [K, K] products."""
     del eps  # only through ρ, which is saved
     h, kernel, bias, scale, beta, mu, rho, z = res
+    dt, n = mu.dtype, kernel.shape[-1]
     k_gemm = kernel.astype(h.dtype)
     a1, a2 = _row_terms(h, k_gemm, bias, scale, beta, mu, rho, z, dz, d)
-    xhat = _normalised(h, k_gemm, bias, mu, rho, d)  # [2, R, T, d]
-    gam, bet = _segments(scale, d)[:, None], _segments(beta, d)[:, None]
-    fg = gam * xhat + bet
-    d_fg = dz[None, ..., None] * fg[::-1]  # d f̂ = dz_N∘ĝ, d ĝ = dz_N∘f̂
-    dy_seg = rho[..., None, None] * (gam * d_fg - a1 - xhat * a2)
-    flat = lambda v: v.reshape(2, -1)  # noqa: E731  # [2, T, d] -> [2, N]
-    d_scale = flat(jnp.sum(d_fg * xhat, axis=1))
-    d_beta = flat(jnp.sum(d_fg, axis=1))
-    d_bias = flat(jnp.sum(dy_seg, axis=1))
-    dy = dy_seg.reshape(*dy_seg.shape[:2], -1).astype(h.dtype)
-    dh = jnp.matmul(dy, jnp.swapaxes(k_gemm, -1, -2))
-    d_kernel = jnp.matmul(jnp.swapaxes(h, -1, -2), dy, preferred_element_type=kernel.dtype)
-    grads = (dh, d_kernel, d_bias, d_scale, d_beta)
+    fg = _segments(scale, d)[:, None] * _normalised(h, k_gemm, bias, mu, rho, d) + _segments(beta, d)[:, None]
+    e = (dz[None, ..., None] * fg[::-1]).reshape(*h.shape[:2], n).astype(h.dtype)
+    hf = h.astype(dt)
+    aug = jnp.concatenate([rho[..., None] * hf, rho[..., None], jnp.ones_like(rho)[..., None]], -1)
+    big = jnp.matmul(jnp.swapaxes(aug.astype(h.dtype), -1, -2), e, preferred_element_type=dt)
+    e_h, e_rho, e_one = big[:, :-2], big[:, -2], big[:, -1]
+    w_bar, w_c, b_c, gram, c, _ = _centred(k_gemm.astype(dt), bias)
+    pa1, da = rho * a1[..., 0, 0], rho * rho * a2[..., 0, 0]  # [2, R]
+    hdh = jnp.einsum("srk,sr,srj->skj", hf, da, hf)
+    h_a1, h_d1 = jnp.einsum("srk,sr->sk", hf, pa1), jnp.einsum("srk,sr->sk", hf, da)
+    d_scale = jnp.sum(w_c * e_h, axis=1) + b_c * e_rho
+    d_kernel = scale[:, None] * e_h - h_a1[..., None] - jnp.matmul(hdh, w_c) - h_d1[..., None] * b_c[:, None]
+    d_bias = scale * e_rho - pa1.sum(-1)[:, None] - jnp.einsum("sk,skn->sn", h_d1, w_c) - da.sum(-1)[:, None] * b_c
+    w_scaled = (k_gemm.astype(dt) * scale[:, None]).astype(h.dtype)
+    dh = rho[..., None] * jnp.matmul(e, jnp.swapaxes(w_scaled, -1, -2), preferred_element_type=dt)
+    dh = (
+        dh
+        - pa1[..., None] * (n * w_bar)[:, None]
+        - da[..., None] * n * (jnp.einsum("srk,skj->srj", hf, gram) + c[:, None])
+    )
+    grads = (dh, d_kernel, d_bias, d_scale, e_one)
     return tuple(g.astype(p.dtype) for g, p in zip(grads, (h, kernel, bias, scale, beta), strict=True))
 
 

@@ -188,22 +188,23 @@ def test_residuals_hold_no_row_by_n_tensor():
     assert sorted(s for s in fused if n in s) == sorted([(2, k, n), (2, n), (2, n), (2, n)])
 
 
-def test_gradient_reduces_wide_tensors_over_rows_only():
-    """The gradient makes one pass along the N-wide rows (the forward's segment product); LayerNorm's
-    per-row backward terms come from [R, T] quantities, so every other reduction of an [R, N]-sized tensor
-    sums over the rows (the column sums for dγ, dβ, db)."""
+def test_gradient_reduces_no_wide_tensor_but_the_forward_segment_product():
+    """The only reduction of an [R, N]-sized tensor in the gradient is the forward's segment product (along
+    the rows). LayerNorm's per-row backward terms come from [R, T] quantities, and the column sums for dγ,
+    dβ and db come out of the GEMM [ρh | ρ | 1]ᵀ e, so no reduction sums a wide tensor over its rows."""
     r, k, t, d = 5, 6, 3, 4
     ops = _head_operands(jax.random.key(3), r, k, t, d, jnp.float32)
     w = jax.random.normal(jax.random.key(4), (r, t))
     grad = jax.make_jaxpr(jax.grad(_loss(lambda *a: fused_bilinear_head(*a, d, LN_EPS), w), argnums=(0, 1, 2, 3, 4)))
 
-    def along_rows(eqn):
-        shape, axes = eqn.invars[0].aval.shape, eqn.params["axes"]
-        wide = t * d in shape or (t in shape and d in shape)
-        return r in shape and wide and shape.index(r) not in axes
+    def wide(eqn):
+        shape = eqn.invars[0].aval.shape
+        return r in shape and (t * d in shape or (t in shape and d in shape))
 
-    wide = [e for e in jaxpr_eqns(grad(*ops).jaxpr, "reduce_sum") if along_rows(e)]
-    assert len(wide) == 1, [(e.invars[0].aval.shape, e.params["axes"]) for e in wide]
+    reductions = [e for e in jaxpr_eqns(grad(*ops).jaxpr, "reduce_sum") if wide(e)]
+    assert len(reductions) == 1, [(e.invars[0].aval.shape, e.params["axes"]) for e in reductions]
+    shape, axes = reductions[0].invars[0].aval.shape, reductions[0].params["axes"]
+    assert shape.index(r) not in axes  # along the rows: the segment product
 
 
 def test_fused_head_rejects_no_layernorm_and_bf16_parameters():
@@ -238,7 +239,7 @@ def test_bf16_head_gemms_take_bf16_operands_and_match_float64():
     w = jax.random.normal(jax.random.key(10), (r, t), jnp.float32)
     fused = _loss(lambda *a: fused_bilinear_head(*a, d, LN_EPS), w)
     low, other = _bf16_dots(fused, *ops)
-    assert len(low) == 4  # y, y again in the backward, dh, dW: the [rows, N] GEMMs
+    assert len(low) == 4  # y, y again in the backward, [ρh | ρ | 1]ᵀ e and e (W∘γ)ᵀ: the [rows, N] GEMMs
     assert all(max(v.aval.shape[-2] for v in e.invars if v.aval.ndim > 1) <= k for e in other)  # stats only
     errors = {}
     for name, head in (("fused", fused_bilinear_head), ("plain", _plain_bf16_head)):
