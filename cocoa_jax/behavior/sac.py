@@ -70,9 +70,8 @@ class SACConfig:
     # (the first pair that applies); later chunks updates_per_step. Shapes a run's learning curve, e.g. fast
     # early learning then slow progress, so its replay buffer holds what D4RL's did up to the medium.
     updates_schedule: tuple[tuple[int, int], ...] = ()
-    # Uniform-random warm-up, no updates. rlkit's examples/sac.py (min_num_steps_before_training) collects
-    # 1,000 steps, with the untrained policy; each of its ~20-step hopper/walker2d episodes ends up in a
-    # medium-replay buffer, so a longer warm-up adds short episodes to it.
+    # Uniform-random warm-up, no updates. (rlkit's examples/sac.py, min_num_steps_before_training, collects
+    # 1,000 steps with the untrained policy instead.)
     random_steps: int = 10_000
     checkpoint_every: int = 10_000  # env steps per compiled chunk = between saved actors
     # --- SAC ---
