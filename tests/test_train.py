@@ -132,17 +132,16 @@ def test_grouped_curve_evaluation_resumes_mid_group(hopper_file, tmp_path):
 def test_automatic_eval_group():
     run = dict(task="hopper-medium-v2", epochs=1000, eval_every=10, last_k=10, eval_episodes=10)
     assert len(TrainConfig(**run).eval_epochs()) == 99  # epochs 10..990; 991-1000 are the last-k window
-    assert TrainConfig(num_seeds=4, **run).curve_group_size("mjx") == 26  # ceil(1024 / 40)
-    assert TrainConfig(num_seeds=16, **run).curve_group_size("mjx") == 10  # 640 episodes already; floor 10
-    assert TrainConfig(num_seeds=1, **run).curve_group_size("mjx") == 99  # capped at the curve's evaluations
-    assert TrainConfig(num_seeds=4, **run).curve_group_size("cpu") == 10
-    assert TrainConfig(num_seeds=4, eval_group=3, **run).curve_group_size("mjx") == 3
-    assert TrainConfig(num_seeds=1, epochs=5, eval_every=10, last_k=1).curve_group_size("mjx") == 1
+    assert TrainConfig(num_seeds=4, **run).curve_group_size() == 26  # ceil(1024 / 40)
+    assert TrainConfig(num_seeds=16, **run).curve_group_size() == 10  # 640 episodes already; floor 10
+    assert TrainConfig(num_seeds=1, **run).curve_group_size() == 99  # capped at the curve's evaluations
+    assert TrainConfig(num_seeds=4, eval_backend="cpu", **run).curve_group_size() == 26  # either evaluator
+    assert TrainConfig(num_seeds=4, eval_group=3, **run).curve_group_size() == 3
+    assert TrainConfig(num_seeds=1, epochs=5, eval_every=10, last_k=1).curve_group_size() == 1
     # The group's actors stay under MAX_CURVE_BUFFER_BYTES (256 MiB): 4 seeds x 20 MiB -> 3 snapshots.
-    assert TrainConfig(num_seeds=4, **run).curve_group_size("mjx", actor_bytes=20 * 2**20) == 3
-    assert TrainConfig(num_seeds=4, **run).curve_group_size("cpu", actor_bytes=20 * 2**20) == 3
-    assert TrainConfig(num_seeds=4, **run).curve_group_size("mjx", actor_bytes=250_000) == 26  # IQL's actor
-    assert TrainConfig(num_seeds=4, eval_group=7, **run).curve_group_size("mjx", actor_bytes=2**30) == 7
+    assert TrainConfig(num_seeds=4, **run).curve_group_size(actor_bytes=20 * 2**20) == 3
+    assert TrainConfig(num_seeds=4, **run).curve_group_size(actor_bytes=250_000) == 26  # IQL's actor
+    assert TrainConfig(num_seeds=4, eval_group=7, **run).curve_group_size(actor_bytes=2**30) == 7
     with pytest.raises(ValueError, match="eval_group"):
         TrainConfig(eval_group=0)
 
@@ -220,8 +219,8 @@ def test_resume_keeps_the_started_eval_group(hopper_file, tmp_path):
     assert log_rows(tmp_path / "resumed") == log_rows(tmp_path / "straight")
     saved = json.loads((tmp_path / "resumed" / "config.json").read_text())["train"]
     assert saved["eval_group"] == 2
-    train(_cfg(hopper_file, epochs=2, eval_every=100), tmp_path / "fresh", progress=False)
-    assert json.loads((tmp_path / "fresh" / "config.json").read_text())["train"]["eval_group"] == 10
+    train(_cfg(hopper_file, epochs=4, eval_every=1, last_k=1), tmp_path / "fresh", progress=False)
+    assert json.loads((tmp_path / "fresh" / "config.json").read_text())["train"]["eval_group"] == 3  # all of 1-3
 
 
 def test_vmapped_seeds_equal_seeds_run_alone(hopper_file, tmp_path):

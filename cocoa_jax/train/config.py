@@ -17,8 +17,8 @@ ANCHOR_MODES = ("rollout", "heuristic")
 # so that those runs resume (their config.json lacks them).
 _LATER_FIELDS = {"cells": (), "anchor_mode": "rollout"}
 MODEL_BUFFER_FORMATS = ("rows", "replay")
-CPU_EVAL_GROUP = 10  # the automatic eval_group with the CPU evaluator, and its floor with MJX
-MJX_EVAL_BATCH = 1024  # episodes per MJX evaluation call the automatic eval_group aims for
+MIN_EVAL_GROUP = 10  # the floor of the automatic eval_group
+EVAL_BATCH = 1024  # episodes per evaluation call the automatic eval_group aims for
 # The automatic eval_group keeps its [G, S] actor buffer (on the device and in every checkpoint) under
 # this: CQL+COCOA's 8192-wide actor is 19 MB a seed, so 4 seeds get groups of 3, not 26.
 MAX_CURVE_BUFFER_BYTES = 256 * 2**20
@@ -200,19 +200,16 @@ class TrainConfig:
         )
         return cfg.with_net(compute_dtype=self.compute_dtype, fused_head=self.fused_head, remat_head=self.remat_head)
 
-    def curve_group_size(self, eval_backend: str, actor_bytes: int = 0) -> int:
-        """``eval_group``, or when None: 10 with the CPU evaluator (its cost grows with episodes, so
-        batching gains nothing and smaller groups log sooner); with MJX enough snapshots for at least
-        ``MJX_EVAL_BATCH`` episodes per call, at least 10, at most the run's curve evaluations (an MJX
-        step is latency-bound). Either way the group's actors (``actor_bytes`` per seed) stay under
-        ``MAX_CURVE_BUFFER_BYTES``."""
+    def curve_group_size(self, actor_bytes: int = 0) -> int:
+        """``eval_group``, or when None: enough snapshots for at least ``EVAL_BATCH`` episodes per call, at
+        least ``MIN_EVAL_GROUP``, at most the run's curve evaluations; the group's actors (``actor_bytes``
+        per seed) stay under ``MAX_CURVE_BUFFER_BYTES``. Both evaluators pay per step of a call, whatever
+        its episodes: an MJX step is latency-bound, and the C-MuJoCo evaluator's lock-step round trip
+        (policy, then every worker) costs as much as stepping tens of envs."""
         if self.eval_group is not None:
             return self.eval_group
-        if eval_backend == "cpu":
-            wanted = CPU_EVAL_GROUP
-        else:
-            wanted = max(CPU_EVAL_GROUP, math.ceil(MJX_EVAL_BATCH / (self.num_lanes * self.eval_episodes)))
-            wanted = min(wanted, len(self.eval_epochs()))
+        wanted = max(MIN_EVAL_GROUP, math.ceil(EVAL_BATCH / (self.num_lanes * self.eval_episodes)))
+        wanted = min(wanted, len(self.eval_epochs()))
         if actor_bytes > 0:
             wanted = min(wanted, MAX_CURVE_BUFFER_BYTES // (self.num_lanes * actor_bytes))
         return max(1, wanted)

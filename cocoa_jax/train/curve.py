@@ -59,7 +59,7 @@ def eval_keys(k_eval: jax.Array, epochs: list[int], n: int, global_seeds: jax.Ar
 
 def resolve_eval_group(cfg: TrainConfig, workdir: pathlib.Path, actor_bytes: Callable[[], int]) -> TrainConfig:
     """Fix ``eval_group`` for this run: the value a resumed run started with (its checkpoints hold
-    groups of that size), else ``curve_group_size`` of this backend (``actor_bytes()`` is only traced
+    groups of that size), else ``curve_group_size`` (``actor_bytes()`` is only traced
     then). config.json records the result."""
     if cfg.eval_group is not None:
         return cfg
@@ -68,8 +68,7 @@ def resolve_eval_group(cfg: TrainConfig, workdir: pathlib.Path, actor_bytes: Cal
         saved = json.loads(config_path.read_text()).get("train", {}).get("eval_group")
         if isinstance(saved, int):
             return dataclasses.replace(cfg, eval_group=saved)
-    backend = cfg.resolved_backend(jax.default_backend())
-    return dataclasses.replace(cfg, eval_group=cfg.curve_group_size(backend, actor_bytes()))
+    return dataclasses.replace(cfg, eval_group=cfg.curve_group_size(actor_bytes()))
 
 
 def actor_bytes(algo: algos.Algorithm) -> int:
