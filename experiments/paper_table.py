@@ -3,8 +3,10 @@ published numbers beside ours, the anchor-seeking ablation and learning curves.
 
     python -m experiments.paper_table --results=results/ [--out=table.md] [--plots_dir=plots/]
 
-A cell is one (algorithm, variant, task): a run directory under ``--results`` holding the trainer's
-``summary.json`` (and its ``metrics.jsonl`` for the curve). The score is the trainer's: per seed, the mean
+A cell is one (algorithm, variant, task), or one grid point of it (a sweep's ``--grid``): a run directory
+under ``--results`` holding the trainer's ``summary.json`` (and its ``metrics.jsonl`` for the curve). Where
+a task has grid points, Table 1 shows the cell run with the defaults if there is one, else the grid point
+with the best score, marked, and a grid table lists every point. The score is the trainer's: per seed, the mean
 of the last ``last_k`` epochs' evaluations; a cell is mean ± std over its seeds. The confidence interval of
 +COCOA − alone resamples the seeds of each arm with replacement (percentile bootstrap); the paper gives
 none. Published numbers come from :mod:`experiments.published_scores`, marked by source.
@@ -19,6 +21,7 @@ import json
 import statistics
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -46,6 +49,16 @@ class Cell:
     epochs: int | None = None
     curve: tuple[tuple[int, ...], tuple[tuple[float, ...], ...]] | None = None  # epochs, per-epoch seed scores
     data_sha256: str | None = None  # of the transitions trained on (cells on different data do not compare)
+    overrides: tuple[tuple[str, Any], ...] = ()  # the grid point's algorithm config fields; () = the defaults
+    picked_from: int = 0  # > 0: the best of this many grid points, shown in Table 1 for the task
+
+    @property
+    def key(self) -> tuple[str, str, str]:
+        return (self.algo, self.variant, self.task)
+
+    @property
+    def point(self) -> str:
+        return ", ".join(f"{k}={v}" for k, v in self.overrides) or "defaults"
 
     @property
     def mean(self) -> float:
@@ -83,7 +96,15 @@ def read_cell(path: Path, root: Path) -> Cell:
         epochs=s.get("epochs"),
         curve=_curve(path.parent / "metrics.jsonl"),
         data_sha256=(s.get("data") or {}).get("sha256"),
+        overrides=_overrides(s.get("cell") or {}, rel),
     )
+
+
+def _overrides(cell: dict, rel: str) -> tuple[tuple[str, Any], ...]:
+    pairs = cell.get("overrides") or ()
+    if not all(isinstance(p, (list, tuple)) and len(p) == 2 and isinstance(p[0], str) for p in pairs):
+        raise CellError(f"{rel}: 'cell.overrides' must be [field, value] pairs, got {pairs!r}")
+    return tuple((k, v) for k, v in pairs)
 
 
 def _curve(path: Path):
@@ -96,20 +117,43 @@ def _curve(path: Path):
     return tuple(int(r["epoch"]) for r in rows), tuple(tuple(float(x) for x in r["score"]) for r in rows)
 
 
-def load_cells(root: Path) -> dict[tuple[str, str, str], Cell]:
-    """Every cell under ``root``, keyed by (algorithm, variant, task); two files for one cell is an error."""
+def read_cells(root: Path) -> list[Cell]:
+    """Every cell and grid point under ``root``; two files for one of them is an error."""
     root = Path(root)
     if not root.is_dir():
         raise CellError(f"--results={root}: not a directory")
-    cells: dict[tuple[str, str, str], Cell] = {}
+    seen: dict[tuple, Cell] = {}
     # glob follows links to run directories (Path.rglob does not)
     for path in sorted(Path(p) for p in glob.glob(str(root / "**" / "summary.json"), recursive=True)):
         c = read_cell(path, root)
-        key = (c.algo, c.variant, c.task)
-        if key in cells:
-            raise CellError(f"{c.source} and {cells[key].source}: both are {key}; keep one")
-        cells[key] = c
+        key = (*c.key, c.overrides)
+        if key in seen:
+            what = c.key if not c.overrides else (*c.key, c.point)
+            raise CellError(f"{c.source} and {seen[key].source}: both are {what}; keep one")
+        seen[key] = c
+    return list(seen.values())
+
+
+def table_cells(found: list[Cell]) -> dict[tuple[str, str, str], Cell]:
+    """Table 1's cell per (algorithm, variant, task): the one run with the defaults, else the grid point with
+    the best mean score (``picked_from`` says of how many; picked on the score it reports, so biased up)."""
+    by_key: dict[tuple[str, str, str], list[Cell]] = {}
+    for c in found:
+        by_key.setdefault(c.key, []).append(c)
+    cells = {}
+    for key, group in by_key.items():
+        default = [c for c in group if not c.overrides]
+        if default:
+            cells[key] = default[0]
+        else:
+            best = max(group, key=lambda c: c.mean)
+            cells[key] = dataclasses.replace(best, picked_from=len(group))
     return cells
+
+
+def load_cells(root: Path) -> dict[tuple[str, str, str], Cell]:
+    """Table 1's cells under ``root``, keyed by (algorithm, variant, task) (see :func:`table_cells`)."""
+    return table_cells(read_cells(root))
 
 
 def bootstrap_diff(
@@ -137,7 +181,7 @@ def bootstrap_mean_diff(pairs: list, n_boot: int = 10_000, seed: int = 0) -> tup
 def _fmt(c: Cell | None) -> str:
     if c is None:
         return "—"
-    mark = "" if c.complete else " *"
+    mark = ("" if c.complete else " *") + (" ‡" if c.picked_from else "")
     return f"{c.mean:.1f} ± {c.std:.1f}{mark}"
 
 
@@ -257,15 +301,42 @@ def ablation_table(cells: dict) -> list[str]:
     return table_lines(["task", "CQL", "CQL+COCOA w/o A.S.", "CQL+COCOA"], rows)
 
 
-def cells_list(cells: dict) -> list[str]:
-    """Which cells there are, complete or not, and what their score averages over."""
+_VARIANT_NAMES = {"alone": "", "cocoa": " +COCOA", "cocoa_heuristic": " +COCOA w/o A.S."}
+
+
+def _order(c: Cell) -> tuple:
+    return (c.algo, c.variant, c.task, c.point)
+
+
+def grid_table(found: list[Cell]) -> list[str]:
+    """Every grid point of the tasks that have them, the one Table 1 shows marked."""
+    keys = {c.key for c in found if c.overrides}
+    shown = table_cells(found)
+    rows = [
+        [
+            NAMES[c.algo] + _VARIANT_NAMES[c.variant],
+            c.task,
+            c.point,
+            str(len(c.scores)),
+            _fmt(dataclasses.replace(c, picked_from=0)),
+            "yes" if shown[c.key].source == c.source else "",
+        ]
+        for c in sorted((c for c in found if c.key in keys), key=_order)
+    ]
+    if not rows:
+        return ["No grid points."]
+    return table_lines(["cell", "task", "grid point", "seeds", "score", "in Table 1"], rows)
+
+
+def cells_list(found: list[Cell]) -> list[str]:
+    """Which cells and grid points there are, complete or not, and what their score averages over."""
     rows = []
-    for (algo, variant, task), c in sorted(cells.items()):
+    for c in sorted(found, key=_order):
         curve = "" if c.curve is None else f"{len(c.curve[0])} evaluations"
         rows.append(
             [
-                NAMES[algo] + {"alone": "", "cocoa": " +COCOA", "cocoa_heuristic": " +COCOA w/o A.S."}[variant],
-                task,
+                NAMES[c.algo] + _VARIANT_NAMES[c.variant] + ("" if not c.overrides else f" ({c.point})"),
+                c.task,
                 str(len(c.scores)),
                 "yes" if c.complete else "**no**",
                 "" if c.epochs is None else str(c.epochs),
@@ -310,12 +381,15 @@ def plot_curves(cells: dict, out_dir: Path) -> list[Path]:
     return written
 
 
-def render(cells: dict, n_boot: int = 10_000) -> str:
+def render(cells: dict, n_boot: int = 10_000, found: list[Cell] | None = None) -> str:
+    """The markdown page: Table 1's ``cells`` and, from ``found`` (default: those cells), the grid points."""
+    found = list(cells.values()) if found is None else found
     lines = [
         "# COCOA's Table 1, reproduced",
         "",
         "D4RL v2 normalised score: per seed, the mean of the last k epochs' evaluations; each cell mean ± std "
-        "over seeds (population std), the paper's Table 1 value in brackets. `*`: the run is not complete.",
+        "over seeds (population std), the paper's Table 1 value in brackets. `*`: the run is not complete. "
+        "`‡`: the best of the task's grid points (see the grid table), picked on the score it reports.",
         "",
         *main_table(cells),
         "",
@@ -334,9 +408,13 @@ def render(cells: dict, n_boot: int = 10_000) -> str:
         "",
         *ablation_table(cells),
         "",
+        "## Grid points",
+        "",
+        *grid_table(found),
+        "",
         "## Cells",
         "",
-        *cells_list(cells),
+        *cells_list(found),
         "",
         "Sources: Song, Lee and Kim, ICLR 2024, Tables 1 and 2; yihaosun1124/OfflineRL-Kit README.md; "
         "tinkoff-ai/CORL README.md.",
@@ -353,14 +431,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--n_boot", type=int, default=10_000, help="bootstrap replicates")
     args = p.parse_args(argv)
     try:
-        cells = load_cells(Path(args.results))
+        found = read_cells(Path(args.results))
     except CellError as e:
         print(f"paper_table: {e}", file=sys.stderr)
         return 1
-    text = render(cells, args.n_boot)
+    cells = table_cells(found)
+    text = render(cells, args.n_boot, found)
     if args.out:
         Path(args.out).write_text(text)
-        print(f"wrote {args.out} ({len(cells)} cells)")
+        print(f"wrote {args.out} ({len(found)} cells)")
     else:
         print(text)
     if args.plots_dir:

@@ -98,3 +98,36 @@ def test_tables_from_cells(tmp_path):
     assert (tmp_path / "plots" / "iql_hopper-medium.png").stat().st_size > 0
     assert not (tmp_path / "plots" / "cql_walker2d-medium-expert.png").exists()  # no curve, no plot
     assert pt.main([f"--results={tmp_path / 'nothing'}"]) == 1
+
+
+def test_grid_points_each_a_cell_table1_shows_the_defaults_else_the_best_point_marked(tmp_path):
+    root = tmp_path / "results"
+
+    def point(name, task, scores, overrides):
+        return _cell(root, name, "mopo", True, task, scores, cell={"overrides": overrides})
+
+    point("m05", "hopper-medium-v2", [40.0, 42.0], [["penalty_coef", 0.5]])
+    point("m25", "hopper-medium-v2", [50.0, 52.0], [["penalty_coef", 2.5]])
+    point("w05", "walker2d-medium-v2", [70.0, 70.0], [["penalty_coef", 0.5]])
+    _cell(root, "wdef", "mopo", True, "walker2d-medium-v2", [60.0, 62.0])  # the defaults win over a better point
+    found = pt.read_cells(root)
+    assert len(found) == 4
+    cells = pt.table_cells(found)
+    hopper, walker = cells[("mopo", "cocoa", "hopper-medium")], cells[("mopo", "cocoa", "walker2d-medium")]
+    assert (hopper.mean, hopper.picked_from, hopper.point) == (51.0, 2, "penalty_coef=2.5")
+    assert (walker.mean, walker.picked_from, walker.point) == (61.0, 0, "defaults")
+    text = pt.render(cells, n_boot=100, found=found)
+    assert "| hopper-medium | — (54.1) | — (61.9) | — (66.0) | — (66.3) | — (65.5) |" in text  # MOPO columns follow
+    assert "51.0 ± 1.0 ‡ (" in text and "61.0 ± 1.0 (" in text
+    grid = text.split("## Grid points")[1].split("## Cells")[0]
+    assert "| MOPO +COCOA | hopper-medium | penalty_coef=2.5 | 2 | 51.0 ± 1.0 | yes |" in grid
+    assert "| MOPO +COCOA | hopper-medium | penalty_coef=0.5 | 2 | 41.0 ± 1.0 |  |" in grid
+    assert "| MOPO +COCOA | walker2d-medium | defaults | 2 | 61.0 ± 1.0 | yes |" in grid
+    assert "| MOPO +COCOA (penalty_coef=0.5) | walker2d-medium |" in text.split("## Cells")[1]
+    # the same grid point twice is still an error; malformed overrides name the file
+    point("again", "hopper-medium-v2", [1.0], [["penalty_coef", 0.5]])
+    with pytest.raises(pt.CellError, match=r"both are \('mopo', 'cocoa', 'hopper-medium', 'penalty_coef=0.5'\)"):
+        pt.read_cells(root)
+    bad = _cell(tmp_path / "other", "bad", "mopo", True, "hopper-medium-v2", [1.0], cell={"overrides": ["x"]})
+    with pytest.raises(pt.CellError, match="bad/summary.json: 'cell.overrides' must be"):
+        pt.read_cell(bad / "summary.json", tmp_path / "other")

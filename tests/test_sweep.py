@@ -146,6 +146,11 @@ def test_a_lane_study_packs_cells_into_one_program_and_cuts_each_cells_result(tm
     assert group_dir.name.startswith("iql-alone-hopper-4lanes-")
     again = sweep.run_sweep(base, todo, tmp_path / "lanes", progress=False, lanes=True)
     assert sorted(again.skipped) == sorted(names) and not again.done
+    found = paper_table.read_cells(tmp_path / "lanes" / "results")  # grid points are cells of the table too
+    assert sorted((c.task, c.point) for c in found) == [
+        (t, f"expectile={e}") for t in ("hopper-medium", "hopper-medium-replay") for e in (0.7, 0.9)
+    ]
+    assert all(c.picked_from == 2 for c in paper_table.table_cells(found).values())
 
     # one of those cells the usual way, alone: the same scores and the same curve
     cell = next(c for c in todo if c.name == "iql-alone-hopper-medium-replay-v2-expectile=0.9")
