@@ -26,14 +26,14 @@ def _raw(norm: float) -> float:
     return -20.272305 + norm / 100 * (3234.3 + 20.272305)
 
 
-def _score(norm: float, length: float = 457.0, det_gap: float = 10.0) -> dict:
+def _score(norm: float, length: float = 457.0, det_gap: float = 10.0, std: float = 9.0) -> dict:
     r = _raw(norm)
     return {
         "episodes": 120,
         "return_mean": r,
-        "return_std": 300.0,
+        "return_std": std / 100 * (3234.3 + 20.272305),
         "normalized_mean": norm,
-        "normalized_std": 9.0,
+        "normalized_std": std,
         "standard_error": 0.8,
         "mean_episode_length": length,
         "deterministic_return_mean": r + det_gap,
@@ -45,10 +45,14 @@ def test_judge_by_hand():
     assert normalized_score("hopper", 1422.1) == pytest.approx(HOPPER_TARGET, abs=0.01)
     ok = judge(_score(46.0, length=420.0), "hopper", env_steps=380_000)
     assert ok["gap"] == pytest.approx(46.0 - HOPPER_TARGET, abs=0.01)
-    assert ok["return_ok"] and ok["length_ok"] and ok["replay_ok"] and ok["deterministic_ok"]
-    bad = judge(_score(47.5, length=360.0, det_gap=-5.0), "hopper", env_steps=300_000)
-    # 47.5 − 44.32 > 3; 360 / 457.4 − 1 = −21 %; 300k / 402k − 1 = −25 %; deterministic below sampled
+    assert ok["return_ok"] and ok["length_ok"] and ok["replay_ok"] and ok["deterministic_ok"] and ok["spread_ok"]
+    bad = judge(_score(47.5, length=360.0, det_gap=-5.0, std=26.6), "hopper", env_steps=300_000)
+    # 47.5 − 44.32 > 3; 360 / 457.4 − 1 = −21 %; 300k / 402k − 1 = −25 %; deterministic below sampled;
+    # a std of 26.6 points against D4RL's 379.0 raw = 11.66 points is +128 %
     assert not (bad["return_ok"] or bad["length_ok"] or bad["replay_ok"] or bad["deterministic_ok"])
+    assert not bad["spread_ok"]
+    assert judge(_score(46.0, std=17.4), "hopper", 400_000)["spread_ok"]  # +49 %
+    assert not judge(_score(46.0, std=5.8), "hopper", 400_000)["spread_ok"]  # −50.3 %
 
 
 def _pick(scores: dict[int, dict], steps: list[int], candidates: int = 6, kind: str = "medium"):
@@ -77,6 +81,9 @@ def test_preference_replay_size_then_deterministic_then_nearest():
     assert [r["checkpoint"] for r in table] == [0, 1, 2, 3]
     scores[2] = _score(46.5, length=300.0)  # now out of band by its episode length
     assert _pick(scores, steps)[0] == 3
+    # the spread ranks after the deterministic return and before the distance to the target
+    scores = {0: _score(44.5, std=26.6), 1: _score(46.5, std=12.0), 2: _score(44.0, std=12.0, det_gap=-1.0)}
+    assert _pick(scores, [400_000] * 3)[0] == 1
 
 
 def test_no_checkpoint_in_band_says_what_to_do():

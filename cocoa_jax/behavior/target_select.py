@@ -13,7 +13,9 @@ finer rule was published. This rule targets the files themselves, from :mod:`coc
    episode length within 20 % of D4RL's. Among those, the choice prefers a replay buffer (its env steps)
    within 20 % of D4RL's medium-replay size, then one whose training log previews D4RL's medium-replay
    episode count and return (:func:`buffer_prediction`), then a deterministic return at least the sampled
-   one (D4RL's signature: a deterministic BC beats its medium data), then the mean nearest the target.
+   one (D4RL's signature: a deterministic BC beats its medium data), then a spread of returns within
+   ``SPREAD_TOLERANCE`` of D4RL's (a medium that often falls and often runs far gives data that
+   advantage-weighted learners exploit beyond D4RL's), then the mean nearest the target.
 
 The expert rule (``kind="expert"``) is the same with D4RL's expert statistics: in band by return and
 episode length, then the mean nearest the target (a replay buffer and D4RL's BC signature are medium facts).
@@ -40,6 +42,7 @@ from cocoa_jax.data.d4rl_targets import RELATIVE_TOLERANCE, get_target, within_a
 from cocoa_jax.data.tasks import normalized_score
 
 CHUNK = 50  # episodes per evaluation job (one process steps them together)
+SPREAD_TOLERANCE = 0.5  # relative, of the normalised return's std: a preference, not a band
 
 
 @dataclasses.dataclass(frozen=True)
@@ -147,6 +150,7 @@ def judge(score: dict, env: str, env_steps: int, kind: str = "medium") -> dict:
     return checks | {
         "replay_ok": within_relative(env_steps, replay.transitions, RELATIVE_TOLERANCE),
         "deterministic_ok": score["deterministic_return_mean"] >= score["return_mean"],
+        "spread_ok": within_relative(score["normalized_std"], target.normalized_std, SPREAD_TOLERANCE),
     }
 
 
@@ -214,6 +218,7 @@ def pick_by_target(
             not r.get("replay_ok", True),
             not r.get("buffer_ok", True),
             not r.get("deterministic_ok", True),
+            not r.get("spread_ok", True),
             abs(r["gap"]),
         ),
     )
