@@ -51,6 +51,8 @@ def test_judge_by_hand():
     # a std of 26.6 points against D4RL's 379.0 raw = 11.66 points is +128 %
     assert not (bad["return_ok"] or bad["length_ok"] or bad["replay_ok"] or bad["deterministic_ok"])
     assert not bad["spread_ok"]
+    # deterministic 46.0 + 10 raw = 46.3 points, 7.2 under a BC's 53.51 on D4RL's file; +250 raw: 53.7
+    assert not ok["bc_level_ok"] and judge(_score(46.0, det_gap=250.0), "hopper", 400_000)["bc_level_ok"]
     assert judge(_score(46.0, std=17.4), "hopper", 400_000)["spread_ok"]  # +49 %
     assert not judge(_score(46.0, std=5.8), "hopper", 400_000)["spread_ok"]  # −50.3 %
 
@@ -70,7 +72,7 @@ def _pick(scores: dict[int, dict], steps: list[int], candidates: int = 6, kind: 
     return choice, table, seen
 
 
-def test_preference_replay_size_then_deterministic_then_nearest():
+def test_preference_replay_size_then_deterministic_then_bc_level_then_spread_then_nearest():
     scores = {0: _score(10.0), 1: _score(43.9), 2: _score(46.5), 3: _score(45.0, det_gap=-20.0), 4: _score(90.0)}
     steps = [100_000, 200_000, 400_000, 410_000, 500_000]
     choice, table, seen = _pick(scores, steps, candidates=4)
@@ -81,9 +83,11 @@ def test_preference_replay_size_then_deterministic_then_nearest():
     assert [r["checkpoint"] for r in table] == [0, 1, 2, 3]
     scores[2] = _score(46.5, length=300.0)  # now out of band by its episode length
     assert _pick(scores, steps)[0] == 3
-    # the spread ranks after the deterministic return and before the distance to the target
+    # then the deterministic return at a BC's level on D4RL's file, then the spread, then the distance
     scores = {0: _score(44.5, std=26.6), 1: _score(46.5, std=12.0), 2: _score(44.0, std=12.0, det_gap=-1.0)}
     assert _pick(scores, [400_000] * 3)[0] == 1
+    scores[0] = _score(44.5, std=26.6, det_gap=250.0)
+    assert _pick(scores, [400_000] * 3)[0] == 0
 
 
 def test_no_checkpoint_in_band_says_what_to_do():

@@ -13,7 +13,9 @@ finer rule was published. This rule targets the files themselves, from :mod:`coc
    episode length within 20 % of D4RL's. Among those, the choice prefers a replay buffer (its env steps)
    within 20 % of D4RL's medium-replay size, then one whose training log previews D4RL's medium-replay
    episode count and return (:func:`buffer_prediction`), then a deterministic return at least the sampled
-   one (D4RL's signature: a deterministic BC beats its medium data), then a spread of returns within
+   one (D4RL's signature: a deterministic BC beats its medium data), then a deterministic return within
+   ``BC_TOLERANCE`` of the score a BC reaches on D4RL's file (``BC_LEVEL``: a BC clones the mean action,
+   so it lands near that return), then a spread of returns within
    ``SPREAD_TOLERANCE`` of D4RL's (a medium that often falls and often runs far gives data that
    advantage-weighted learners exploit beyond D4RL's), then the mean nearest the target.
 
@@ -38,7 +40,14 @@ import numpy as np
 
 from cocoa_jax.behavior import policy_io
 from cocoa_jax.behavior.returns import numpy_policy_episodes
-from cocoa_jax.data.d4rl_targets import RELATIVE_TOLERANCE, get_target, within_absolute, within_relative
+from cocoa_jax.data.d4rl_targets import (
+    BC_LEVEL,
+    BC_TOLERANCE,
+    RELATIVE_TOLERANCE,
+    get_target,
+    within_absolute,
+    within_relative,
+)
 from cocoa_jax.data.tasks import normalized_score
 
 CHUNK = 50  # episodes per evaluation job (one process steps them together)
@@ -150,6 +159,7 @@ def judge(score: dict, env: str, env_steps: int, kind: str = "medium") -> dict:
     return checks | {
         "replay_ok": within_relative(env_steps, replay.transitions, RELATIVE_TOLERANCE),
         "deterministic_ok": score["deterministic_return_mean"] >= score["return_mean"],
+        "bc_level_ok": within_absolute(score["deterministic_normalized"], BC_LEVEL[target.task], BC_TOLERANCE),
         "spread_ok": within_relative(score["normalized_std"], target.normalized_std, SPREAD_TOLERANCE),
     }
 
@@ -218,6 +228,7 @@ def pick_by_target(
             not r.get("replay_ok", True),
             not r.get("buffer_ok", True),
             not r.get("deterministic_ok", True),
+            not r.get("bc_level_ok", True),
             not r.get("spread_ok", True),
             abs(r["gap"]),
         ),

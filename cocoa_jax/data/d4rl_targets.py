@@ -104,6 +104,12 @@ TARGETS: dict[str, D4RLTarget] = {
 }
 
 
+# A deterministic BC's score on D4RL's medium files (CORL, tinkoff-ai/CORL README, BC column): D4RL's
+# signature, since BC clones the behaviour policy's mean action and so scores near its deterministic return.
+BC_LEVEL: dict[str, float] = {"halfcheetah-medium-v2": 42.40, "hopper-medium-v2": 53.51, "walker2d-medium-v2": 63.23}
+BC_TOLERANCE = 6.0  # normalised points
+
+
 def get_target(task: str) -> D4RLTarget:
     try:
         return TARGETS[task]
