@@ -77,6 +77,7 @@ flags.DEFINE_enum(
 )
 flags.DEFINE_integer("expert_candidates", 6, "expert_rule=d4rl_target: checkpoints nearest the target scored in full")
 flags.DEFINE_bool("keep_expert", False, "ship only medium and its replay sequence; keep the shipped expert")
+flags.DEFINE_bool("keep_medium", False, "ship only the expert; keep the shipped medium and its replay sequence")
 flags.DEFINE_integer("medium_checkpoint", None, "ship this checkpoint as the medium (skips the medium rule)")
 flags.DEFINE_enum(
     "replay_points",
@@ -162,6 +163,7 @@ def main(_):
             replay_points=FLAGS.replay_points,
             medium_checkpoint=FLAGS.medium_checkpoint,
             reuse_evals=FLAGS.reuse_evals,
+            keep_medium=FLAGS.keep_medium,
         )
         logging.info("shipped in %.1f s: %s", time.time() - t0, json.dumps(result, indent=1))
 

@@ -188,7 +188,13 @@ def test_report_cli_on_a_file(tmp_path, capsys):
             dataset_report.main([])
 
 
-REPORTS = ("d4rl_match_v2.json", "d4rl_match_v3_halfcheetah.json", "d4rl_match_v3_walker2d.json")
+# in the order DATASETS.md renders them: a later report's rows replace an earlier one's
+REPORTS = (
+    "2026-12-18/datasets/d4rl_match_v2.json",
+    "2026-12-18/datasets/d4rl_match_v3_halfcheetah.json",
+    "2026-12-18/datasets/d4rl_match_v3_walker2d.json",
+    "2026-12-22/datasets/d4rl_match_v4_hopper.json",
+)
 
 
 def test_datasets_md_holds_the_committed_report():
@@ -199,7 +205,7 @@ def test_datasets_md_holds_the_committed_report():
     from experiments import dataset_report
 
     repo = pathlib.Path(__file__).resolve().parents[1]
-    paths = [repo / "benchmarks" / "2026-12-18" / "datasets" / name for name in REPORTS]
+    paths = [repo / "benchmarks" / name for name in REPORTS]
     flags.FLAGS.mark_as_parsed()
     with flagsaver.flagsaver(render=",".join(map(str, paths)), doc=str(repo / "DATASETS.md"), check=True):
         assert dataset_report.main([]) == 0

@@ -4,6 +4,7 @@ expert picked by the rule."""
 
 import json
 import math
+import pathlib
 
 import jax
 import jax.numpy as jnp
@@ -157,6 +158,53 @@ def test_ship_an_expert_picked_by_the_rule(tmp_path, monkeypatch):
     with pytest.raises(NoCheckpointInBand, match="no expert candidate"):
         select.select_and_ship(run, "hopper", policy_dir=root, expert_rule="d4rl_target", expert_target_rule=two)
     assert len(json.loads((run / "expert_selection.json").read_text())) == 2  # kept for the next call
+
+
+def test_ship_an_expert_beside_a_kept_medium(tmp_path, monkeypatch):
+    """keep_medium: a run trained for its expert replaces only the expert; the medium, its replay policies and
+    replay.json (shipped from another run) stay byte for byte."""
+    first, second = tmp_path / "medium_run", tmp_path / "expert_run"
+    runs = {
+        first: fake_sac_run(
+            first, [_raw(n) for n in (2.0, 44.0, 80.0)], lambda i: 100_000 * (i + 1), lambda i: [10_000] + [100_000] * i
+        ),
+        second: fake_sac_run(
+            second,
+            [_raw(n) for n in (50.0, 95.0, 108.0, 99.0)],
+            lambda i: 250_000 * (i + 1),
+            lambda i: [10_000] + [100_000] * i,
+        ),
+    }
+    monkeypatch.setattr(select, "evaluate_checkpoints", lambda run_dir, *a, **k: runs[pathlib.Path(run_dir)])
+    full = {("medium_run", 1): _score(44.0), ("expert_run", 2): _score(108.0, length=990.0)}
+    monkeypatch.setattr(
+        target_select,
+        "score_policy",
+        lambda env, path, rule, workers: full.get(
+            (pathlib.Path(path).parents[1].name, int(path.split("ckpt_")[1][:4])), _score(10.0)
+        ),
+    )
+    root = tmp_path / "policies"
+    with pytest.raises(policy_io.PolicyNotShippedError):  # no medium to keep: refused before anything is scored
+        select.select_and_ship(second, "hopper", policy_dir=root, keep_medium=True)
+    with pytest.raises(ValueError, match="keep_medium ships only the expert"):
+        select.select_and_ship(second, "hopper", policy_dir=root, keep_medium=True, keep_expert=True)
+    select.select_and_ship(first, "hopper", policy_dir=root, replay_sequence=1)
+    kept = {p.name: p.read_bytes() for p in (root / "hopper").iterdir() if not p.name.startswith("expert.")}
+    out = select.select_and_ship(
+        second,
+        "hopper",
+        policy_dir=root,
+        keep_medium=True,
+        expert_rule="d4rl_target",
+        expert_target_rule=TargetRule(candidates=2),
+    )
+    assert {p.name: p.read_bytes() for p in (root / "hopper").iterdir() if not p.name.startswith("expert.")} == kept
+    _, card = policy_io.load_policy("hopper", "expert", root)
+    assert card.checkpoint_index == 2 and card.eval_return_mean == full[("expert_run", 2)]["return_mean"]
+    assert "medium kept" in card.notes and "expert: checkpoint 2" in card.notes and "expert_run" in card.notes
+    assert out["medium"]["checkpoint_index"] == 1 and out["replay"]["medium_checkpoint"] == 1
+    assert [r["checkpoint"] for r in out["expert_candidates"]] == [2, 3]
 
 
 def _policy_file(tmp_path, seed: int = 0) -> str:

@@ -14,6 +14,8 @@ D4RL wiki as quoted in ``Farama-Foundation/D4RL`` issue #119).
   expert's, the D4RL wiki's wording (earliest on ties).
 * ``keep_expert``: ship only medium and its replay sequence (a run trained for its medium, e.g. at a lower
   UTD so that its buffer reaches D4RL's medium-replay size), leaving the shipped expert in place.
+  ``keep_medium``: the converse, ship only the expert (a run trained for its expert), leaving the shipped
+  medium, its replay sequence and ``replay.json`` in place.
 * medium-replay: the run's replay buffer at the medium checkpoint held ``buffer_histogram`` rows per
   producing checkpoint. The buffer itself is too large to ship, so ``replay_sequence`` checkpoints over
   [0, medium) are shipped (:func:`replay_segments`), each producer's rows are assigned to the nearest
@@ -201,6 +203,26 @@ def _ship_checkpoint(run_dir, env, index, name, scores, root, episodes, notes) -
     return json.loads(card.to_json())
 
 
+def _ship_expert_only(run_dir, env, expert, final, evals, root, episodes, expert_rule, expert_scored) -> dict:
+    """``keep_medium``: replace the shipped expert by checkpoint ``expert`` of this run; the medium, its replay
+    policies and ``replay.json`` (of another run) stay as they are."""
+    stop = "" if expert == final else f" (expert: checkpoint {expert}, the run treated as stopped there)"
+    notes = f"of {final}{stop}; expert rule {expert_rule}; medium kept; evaluated in gymnasium C MuJoCo"
+    for old in (root / env).glob("expert.*"):
+        old.unlink()
+    card = _ship_checkpoint(run_dir, env, expert, "expert", evals[expert], root, episodes, notes)
+    total = policy_io.shipped_policy_bytes(root)
+    return {
+        "expert": card,
+        "medium": json.loads(policy_io.load_policy(env, "medium", root)[1].to_json()),
+        "medium_candidates": [],
+        "expert_candidates": expert_scored,
+        "replay": json.loads((root / env / "replay.json").read_text()),
+        "shipped_bytes": total,
+        "within_limit": total < policy_io.MAX_SHIPPED_BYTES,
+    }
+
+
 def select_and_ship(
     run_dir: str | pathlib.Path,
     env: str,
@@ -219,6 +241,7 @@ def select_and_ship(
     replay_points: str = "midpoints",
     medium_checkpoint: int | None = None,
     reuse_evals: bool = False,
+    keep_medium: bool = False,
 ) -> dict:
     """Evaluate, pick expert/medium/replay sequence and write them with cards into ``policy_dir``.
 
@@ -228,14 +251,18 @@ def select_and_ship(
     ``medium_checkpoint``: ship this one as the medium, e.g. a selection made before, whose full scores
     ``medium_selection.json`` keeps.
     ``reuse_evals``: keep the screen a previous call wrote to ``cpu_eval.json`` and screen only the
-    checkpoints it lacks (a run extended since)."""
+    checkpoints it lacks (a run extended since). ``keep_medium``: ship only the expert (module docstring)."""
     if medium_rule not in MEDIUM_RULES:
         raise ValueError(f"medium_rule={medium_rule!r}: expected one of {MEDIUM_RULES}")
     if expert_rule not in EXPERT_RULES:
         raise ValueError(f"expert_rule={expert_rule!r}: expected one of {EXPERT_RULES}")
     if keep_expert and expert_rule != "final":
         raise ValueError(f"keep_expert ships no expert: expert_rule={expert_rule!r} has nothing to choose")
+    if keep_medium and (keep_expert or medium_checkpoint is not None):
+        raise ValueError("keep_medium ships only the expert: keep_expert and medium_checkpoint are for the medium")
     run_dir = pathlib.Path(run_dir)
+    root = pathlib.Path(policy_dir) if policy_dir is not None else policy_io.POLICY_DIR
+    kept_medium = policy_io.load_policy(env, "medium", root)[1] if keep_medium else None  # refused if none ships
     log = {line["checkpoint"]: line for line in read_log(run_dir)}
     evals = _screen(run_dir, env, episodes, workers, reuse_evals)
     final = len(evals) - 1
@@ -246,6 +273,8 @@ def select_and_ship(
         expert, expert_scored = _choose_by_target(
             run_dir, env, evals, log, evals, "expert", expert_target_rule, workers, expert_checkpoint
         )
+    if kept_medium is not None:
+        return _ship_expert_only(run_dir, env, expert, final, evals, root, episodes, expert_rule, expert_scored)
     if medium_checkpoint is not None and not 0 <= medium_checkpoint <= expert:
         raise ValueError(f"medium_checkpoint={medium_checkpoint}: expected 0..{expert} (up to the expert)")
     medium, scored = _choose_medium(
@@ -253,7 +282,6 @@ def select_and_ship(
     )
     shipped, segments = replay_segments(log[medium]["buffer_histogram"], medium, replay_sequence, replay_points)
 
-    root = pathlib.Path(policy_dir) if policy_dir is not None else policy_io.POLICY_DIR
     kept = json.loads(policy_io.load_policy(env, "expert", root)[1].to_json()) if keep_expert else None
     env_dir = root / env
     env_dir.mkdir(parents=True, exist_ok=True)
