@@ -132,6 +132,26 @@ def _evaluator(src: Sources, config: str, keys: dict) -> str:
     return "MJX" if it is None else f"MJX, solver {it}/{ls}"
 
 
+def _command_lines(rows: list[dict]) -> list[str]:
+    """One item per run, or per run of consecutive rows with the same command and ``how`` (one recipe over
+    several tasks or datasets), naming every row's files."""
+    groups: list[list[dict]] = []
+    for r in rows:
+        if groups and (groups[-1][0]["command"], groups[-1][0]["how"]) == (r["command"], r["how"]):
+            groups[-1].append(r)
+        else:
+            groups.append([r])
+    out = []
+    for g in groups:
+        files = [
+            f"`{r['summary']}`" + (f", best from `{Path(r['best']['curve']).name}`" if "best" in r else "") for r in g
+        ]
+        names = ", ".join(f"**{r['run']}**" for r in g)
+        numbers = files[0] if len(g) == 1 else "; ".join(f"{r['run']} {f}" for r, f in zip(g, files))
+        out.append(f"- {names} `{g[0]['command']}`. {g[0]['how']}. Numbers: {numbers}.")
+    return out
+
+
 def _scores(m: dict, src: Sources) -> tuple[list[str], dict[str, dict]]:
     sec, keys = m["scores"], m["scores"]["keys"]
     rows, runs, out = [], {}, []
@@ -150,6 +170,7 @@ def _scores(m: dict, src: Sources) -> tuple[list[str], dict[str, dict]]:
                 _algo(src.get(s, k["algo"])),
                 "+COCOA" if src.get(s, k["cocoa"]) else "alone",
                 src.get(s, k["task"]),
+                r["data"],
                 _updates(updates),
                 str(src.get(s, k["seeds"])),
                 _pm(src.get(s, k["last_k_mean"]), src.get(s, k["last_k_std"])),
@@ -161,13 +182,24 @@ def _scores(m: dict, src: Sources) -> tuple[list[str], dict[str, dict]]:
         )
     out += ["## Scores", "", *sec["intro"], ""]
     out += table_lines(
-        ["run", "algorithm", "variant", "task", "updates", "seeds", "last-10", "best", "evaluation", "card", "commit"],
+        [
+            "run",
+            "algorithm",
+            "variant",
+            "task",
+            "data",
+            "updates",
+            "seeds",
+            "last-10",
+            "best",
+            "evaluation",
+            "card",
+            "commit",
+        ],
         rows,
     )
     out += ["", "Commands (the files the numbers are read from, under `benchmarks/`):", ""]
-    for r in sec["rows"]:
-        files = f"`{r['summary']}`" + (f", best from `{Path(r['best']['curve']).name}`" if "best" in r else "")
-        out.append(f"- **{r['run']}** `{r['command']}`. {r['how']}. Numbers: {files}.")
+    out += _command_lines(sec["rows"])
     out += ["", "Notes:", "", *[f"- {n}" for n in sec["notes"]], ""]
     return out, runs
 

@@ -56,6 +56,7 @@ def _run(tmp_path, summary=None, best=None):
         "summary": "r/summary.json",
         "config": "r/config.json",
         "card": "H100",
+        "data": "v4",
         "commit": "abc1234",
         "command": "python -m experiments.train",
         "how": "One process",
@@ -102,7 +103,7 @@ def test_numbers_come_from_the_files(tmp_path):
     )
     text = rt.render(_manifest([row], speed), tmp_path)
     # best: per seed max over the curve (50, 20), (40, 60) and the window (30, 32) -> 50, 60
-    assert "| **S1** | IQL | +COCOA | hopper-medium-v2 | 30 | 2 | 31.0 ± 1.0 | 55.0 ± 5.0 | MJX | H100 |" in text
+    assert "| **S1** | IQL | +COCOA | hopper-medium-v2 | v4 | 30 | 2 | 31.0 ± 1.0 | 55.0 ± 5.0 | MJX | H100 |" in text
     assert (
         "| IQL | +COCOA | 2 | 1,234 | 2,469 | TF32 (default) | H100 | `abc1234` | 30-update run, 3 processes |" in text
     )
@@ -191,3 +192,20 @@ def test_a_curve_without_scores_is_named(tmp_path):
     row["best"] = copy.deepcopy(row["best"]) | {"curve_key": "returns"}
     with pytest.raises(rt.ResultsError, match=r"metrics\.jsonl: key 'returns' not found"):
         rt.render(_manifest([row], []), tmp_path)
+
+
+def test_rows_of_one_recipe_share_one_command_item():
+    """Consecutive rows with the same command and how are one item naming each row's file; others stay apart."""
+    row = {"command": "python -m experiments.train --task=<env>", "how": "One process"}
+    rows = [
+        {**row, "run": "S1", "summary": "a/summary.json"},
+        {**row, "run": "S2", "summary": "b/summary.json"},
+        {**row, "run": "S3", "summary": "c/summary.json", "how": "Two processes"},
+        {**row, "run": "S4", "summary": "d/summary.json"},
+    ]
+    assert rt._command_lines(rows) == [
+        "- **S1**, **S2** `python -m experiments.train --task=<env>`. One process. "
+        "Numbers: S1 `a/summary.json`; S2 `b/summary.json`.",
+        "- **S3** `python -m experiments.train --task=<env>`. Two processes. Numbers: `c/summary.json`.",
+        "- **S4** `python -m experiments.train --task=<env>`. One process. Numbers: `d/summary.json`.",
+    ]
