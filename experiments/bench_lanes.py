@@ -25,7 +25,7 @@ from absl import app, flags
 from cocoa_jax import algos
 from cocoa_jax.cocoa.anchors import precompute_dataset_anchors
 from cocoa_jax.run_io import atomic_write_json
-from cocoa_jax.train.epoch import Carry, init_buffer, make_epoch_fn
+from cocoa_jax.train.epoch import Carry, init_buffer, make_epoch_fn, seed_copies
 from cocoa_jax.train.lanes import LaneIndex, with_values
 from experiments import bench_train
 
@@ -62,6 +62,7 @@ def _setup(name: str, variant: str, cells: int, seeds: int):
         anchor_fn = algos.default_anchor_fn(config, act_dim, seeker=seeker) if cocoa else None
     alg = algos.make_algorithm(name, obs_dim, act_dim, config=config, anchor_fn=anchor_fn)
     if cocoa:  # slot l = lane l here: each (cell, seed) its own models over its cell's rows
+        assert anchor_fn is not None
         cell_of = np.repeat(np.arange(cells), seeds)
         obs = jnp.stack([parts[c].observations for c in cell_of])
         nxt = jnp.stack([parts[c].next_observations for c in cell_of])
@@ -83,8 +84,7 @@ def _carry(alg, keys, cocoa_states, data, values):
     buffer = init_buffer(alg, jax.tree.map(lambda x: x[0], agent), data)
     if buffer is None:
         return Carry(agent)
-    lanes = keys.shape[0]
-    return Carry(agent, jax.tree.map(lambda x: jnp.broadcast_to(x, (lanes,) + x.shape).copy(), buffer))
+    return Carry(agent, seed_copies(buffer, keys.shape[0]))
 
 
 def _time(epoch, carry, args) -> tuple[float, float]:

@@ -93,6 +93,11 @@ def init_buffer(algo: algos.Algorithm, agent_one, data: data_lib.Batch) -> RingB
     return ring_init(jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), rows), algo.collect.capacity)
 
 
+def seed_copies(tree, n: int):
+    """``n`` copies of a one-seed pytree (an empty buffer) along a new leading seed axis, each its own array."""
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape).copy(), tree)
+
+
 def init_rollout_record(algo: algos.Algorithm, agent_one, data: data_lib.Batch, requested: int | None) -> RingBuffer:
     """An empty record of the last rollouts for one seed (``model_buffer``), of ``replay_capacity`` slots."""
     collect = algo.collect

@@ -34,7 +34,7 @@ from cocoa_jax.sharding import SeedSharding, seed_sharding
 from cocoa_jax.train import curve, lanes, model_buffer, models, resume
 from cocoa_jax.train.config import TrainConfig
 from cocoa_jax.train.dataset import load_raw, normalized_act, prepare_transitions
-from cocoa_jax.train.epoch import Carry, epoch_keys, init_buffer, init_rollout_record, make_epoch_fn
+from cocoa_jax.train.epoch import Carry, epoch_keys, init_buffer, init_rollout_record, make_epoch_fn, seed_copies
 from cocoa_jax.train.progress import RunClock, headline, progress_bar
 
 log = logging.getLogger(__name__)
@@ -313,7 +313,7 @@ def _initial_carry(
     if buffer is None:
         return Carry(agent=agent)
     n = keys.init.shape[0]
-    per_seed = lambda tree: placement.seeds(jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape).copy(), tree))
+    per_seed = lambda tree: placement.seeds(seed_copies(tree, n))
     record = None
     if cfg.model_buffer_checkpoint == "replay":
         record = per_seed(init_rollout_record(algo, one, data, cfg.replay_rollouts))
