@@ -203,24 +203,34 @@ def _ship_checkpoint(run_dir, env, index, name, scores, root, episodes, notes) -
     return json.loads(card.to_json())
 
 
-def _ship_expert_only(run_dir, env, expert, final, evals, root, episodes, expert_rule, expert_scored) -> dict:
-    """``keep_medium``: replace the shipped expert by checkpoint ``expert`` of this run; the medium, its replay
-    policies and ``replay.json`` (of another run) stay as they are."""
-    stop = "" if expert == final else f" (expert: checkpoint {expert}, the run treated as stopped there)"
+def _stop_note(expert: int, final: int) -> str:
+    return "" if expert == final else f" (expert: checkpoint {expert}, the run treated as stopped there)"
+
+
+def _shipped(root, expert: dict, medium: dict, medium_scored, expert_scored, replay: dict) -> dict:
+    """What ``select_and_ship`` returns: the two cards, every scored candidate, the replay manifest, the size."""
+    total = policy_io.shipped_policy_bytes(root)
+    return {
+        "expert": expert,
+        "medium": medium,
+        "medium_candidates": medium_scored,
+        "expert_candidates": expert_scored,
+        "replay": replay,
+        "shipped_bytes": total,
+        "within_limit": total < policy_io.MAX_SHIPPED_BYTES,
+    }
+
+
+def _ship_expert_only(run_dir, env, expert, final, evals, root, episodes, expert_rule, expert_scored, medium) -> dict:
+    """``keep_medium``: replace the shipped expert by checkpoint ``expert`` of this run; the medium (``medium``:
+    its card), its replay policies and ``replay.json`` (of another run) stay as they are."""
+    stop = _stop_note(expert, final)
     notes = f"of {final}{stop}; expert rule {expert_rule}; medium kept; evaluated in gymnasium C MuJoCo"
     for old in (root / env).glob("expert.*"):
         old.unlink()
     card = _ship_checkpoint(run_dir, env, expert, "expert", evals[expert], root, episodes, notes)
-    total = policy_io.shipped_policy_bytes(root)
-    return {
-        "expert": card,
-        "medium": json.loads(policy_io.load_policy(env, "medium", root)[1].to_json()),
-        "medium_candidates": [],
-        "expert_candidates": expert_scored,
-        "replay": json.loads((root / env / "replay.json").read_text()),
-        "shipped_bytes": total,
-        "within_limit": total < policy_io.MAX_SHIPPED_BYTES,
-    }
+    replay = json.loads((root / env / "replay.json").read_text())
+    return _shipped(root, card, json.loads(medium.to_json()), [], expert_scored, replay)
 
 
 def select_and_ship(
@@ -274,7 +284,9 @@ def select_and_ship(
             run_dir, env, evals, log, evals, "expert", expert_target_rule, workers, expert_checkpoint
         )
     if kept_medium is not None:
-        return _ship_expert_only(run_dir, env, expert, final, evals, root, episodes, expert_rule, expert_scored)
+        return _ship_expert_only(
+            run_dir, env, expert, final, evals, root, episodes, expert_rule, expert_scored, kept_medium
+        )
     if medium_checkpoint is not None and not 0 <= medium_checkpoint <= expert:
         raise ValueError(f"medium_checkpoint={medium_checkpoint}: expected 0..{expert} (up to the expert)")
     medium, scored = _choose_medium(
@@ -289,10 +301,7 @@ def select_and_ship(
         if not (keep_expert and old.stem == "expert"):
             old.unlink()  # a new run replaces the whole set, so replay.json never mixes runs
 
-    stop_note = (
-        "" if expert == final or keep_expert else f" (expert: checkpoint {expert}, the run treated as stopped there)"
-    )
-
+    stop_note = "" if keep_expert else _stop_note(expert, final)
     notes = f"{stop_note}; medium rule {medium_rule}; expert rule {expert_rule}; evaluated in gymnasium C MuJoCo"
 
     def ship(index: int, name: str) -> dict:
@@ -311,13 +320,4 @@ def select_and_ship(
         "assigned to the nearest shipped checkpoint (see DATASETS.md)",
     }
     (env_dir / "replay.json").write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
-    total = policy_io.shipped_policy_bytes(root)
-    return {
-        "expert": cards["expert"],
-        "medium": cards["medium"],
-        "medium_candidates": scored,
-        "expert_candidates": expert_scored,
-        "replay": manifest,
-        "shipped_bytes": total,
-        "within_limit": total < policy_io.MAX_SHIPPED_BYTES,
-    }
+    return _shipped(root, cards["expert"], cards["medium"], scored, expert_scored, manifest)
