@@ -268,6 +268,30 @@ def test_policy_roundtrip_card_and_missing_policy_error(tmp_path):
     assert policy_io.shipped_policy_bytes() < policy_io.MAX_SHIPPED_BYTES
 
 
+def test_an_earlier_version_folder_as_a_layer_over_the_next(tmp_path, monkeypatch):
+    new, old = tmp_path / "new", tmp_path / "old"
+    for root, files in ((new, {"a.npz": b"x", "b.npz": b"y"}), (old, {"a.npz": b"x", "b.npz": b"z", "c.json": b"w"})):
+        (root / "hopper").mkdir(parents=True)
+        for name, data in files.items():
+            (root / "hopper" / name).write_bytes(data)
+    monkeypatch.setattr(policy_io, "GENERATOR_VERSIONS", {"new": new, "old": old})
+    deleted = policy_io.layer_over(old, "new")
+    assert deleted == [old / "hopper" / "a.npz"]  # only the file with the base's bytes goes
+    assert (old / policy_io.BASE_FILE).read_text() == "new\n"
+    assert policy_io.resolve_policy_file(old, "hopper/a.npz") == new / "hopper" / "a.npz"
+    assert policy_io.resolve_policy_file(old, "hopper/b.npz") == old / "hopper" / "b.npz"  # its own bytes
+    assert policy_io.resolve_policy_file(old, "hopper/c.json") == old / "hopper" / "c.json"
+    assert policy_io.resolve_policy_file(old, "hopper/none.npz") == old / "hopper" / "none.npz"  # in no layer
+    with pytest.raises(policy_io.DatasetError, match="already a layer over 'new'"):
+        policy_io.layer_over(old, "new")
+    (new / policy_io.BASE_FILE).write_text("old\n")
+    with pytest.raises(policy_io.DatasetError, match="cycle"):
+        policy_io.resolve_policy_file(old, "hopper/none.npz")
+    (new / policy_io.BASE_FILE).write_text("v0\n")
+    with pytest.raises(policy_io.DatasetError, match="names 'v0'"):
+        policy_io.resolve_policy_file(new, "hopper/none.npz")
+
+
 def test_pick_medium_and_replay_segments_by_hand():
     returns = np.array([0.0, 300.0, 850.0, 1100.0, 2000.0, 3000.0])
     assert select.pick_medium(returns, 5) == 3  # |1100 - 1000| < |850 - 1000|

@@ -6,6 +6,7 @@ covered by the PolicyNotShippedError tests in test_behavior.py / test_datasets.p
 
 from __future__ import annotations
 
+import hashlib
 import json
 
 import numpy as np
@@ -17,6 +18,7 @@ from cocoa_jax.behavior.returns import numpy_policy_returns
 from cocoa_jax.data import d4rl_targets
 from cocoa_jax.data.tasks import normalized_score
 from cocoa_jax.datagen import check_dataset, get_dataset
+from cocoa_jax.datagen.generate import load_replay_manifest
 from cocoa_jax.envs import cpu
 
 SHIPPED = sorted(p.parent.name for p in policy_io.POLICY_DIR.glob("*/expert.json"))
@@ -24,8 +26,52 @@ SHIPPED = sorted(p.parent.name for p in policy_io.POLICY_DIR.glob("*/expert.json
 VERSIONED = [
     (version, env)
     for version, root in policy_io.GENERATOR_VERSIONS.items()
-    for env in sorted(p.parent.name for p in root.glob("*/expert.json"))
+    for env in SHIPPED
+    if policy_io.policy_paths(env, "expert", root)[1].is_file()
 ]
+
+# The first 16 hex digits of a sha256 over every file one version's datasets read, per env: the expert, the
+# medium, the replay manifest and its segments' policies, cards included. Pinned before versions 1-3 became
+# layers over the next version (policy_io.layer_over), so a layer that resolves to other bytes fails here.
+VERSION_DIGESTS = {
+    "cocoa_jax-datasets-4": {
+        "halfcheetah": "e77d132f8f67d8dc",
+        "hopper": "d533fb443c60fc98",
+        "walker2d": "be6f91dfb1c0b1e2",
+    },
+    "cocoa_jax-datasets-3": {
+        "halfcheetah": "e77d132f8f67d8dc",
+        "hopper": "423ae95a3382241d",
+        "walker2d": "be6f91dfb1c0b1e2",
+    },
+    "cocoa_jax-datasets-2": {
+        "halfcheetah": "dd075a1deacf11c7",
+        "hopper": "423ae95a3382241d",
+        "walker2d": "bd68c59e390a8354",
+    },
+    "cocoa_jax-datasets-1": {
+        "halfcheetah": "832ab10993b7357f",
+        "hopper": "39d67d655fddaaa4",
+        "walker2d": "0751a2abc4a68580",
+    },
+}
+
+
+def _version_digest(version: str, env: str) -> str:
+    root = policy_io.policy_dir_for(version)
+    manifest = load_replay_manifest(env, root)
+    names = ["expert", "medium"] + [s["policy"] for s in manifest["segments"] if s["policy"] != "random"]
+    h = hashlib.sha256()
+    for path in (p for name in names for p in policy_io.policy_paths(env, name, root)):
+        h.update(path.name.encode())
+        h.update(path.read_bytes())
+    h.update(json.dumps(manifest, sort_keys=True).encode())
+    return h.hexdigest()[:16]
+
+
+@pytest.mark.parametrize("version", sorted(VERSION_DIGESTS))
+def test_every_version_resolves_to_its_own_bytes(version):
+    assert {env: _version_digest(version, env) for env in VERSION_DIGESTS[version]} == VERSION_DIGESTS[version]
 
 
 def test_some_policies_ship_and_fit_the_size_cap():
@@ -58,7 +104,7 @@ def test_cards_are_consistent(version, env):
         target = d4rl_targets.get_target(f"{env}-expert-v2")
         assert abs(e_card.normalized_score - target.normalized_mean) <= target.return_tolerance
         assert e_card.eval_episodes >= 100
-    manifest = json.loads((root / env / "replay.json").read_text())
+    manifest = json.loads(policy_io.resolve_policy_file(root, f"{env}/replay.json").read_text())
     assert manifest["medium_checkpoint"] == m_card.checkpoint_index
     assert sum(s["steps"] for s in manifest["segments"]) == manifest["buffer_rows"]
     assert manifest["segments"][0]["policy"] == "random"

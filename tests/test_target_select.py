@@ -16,6 +16,7 @@ from cocoa_jax.behavior import policy_io, sac, select, target_select
 from cocoa_jax.behavior.returns import numpy_policy_episodes
 from cocoa_jax.behavior.target_select import NoCheckpointInBand, TargetRule, judge, pick_by_target
 from cocoa_jax.data import normalized_score
+from cocoa_jax.data.d4rl_targets import bc_level_band
 from tests.helpers import fake_sac_run
 
 # hopper-medium-v2: 1422.1 raw = 44.32 normalised, mean length 457.4; hopper-medium-replay-v2: 402,000 rows
@@ -52,8 +53,12 @@ def test_judge_by_hand():
     # a std of 26.6 points against D4RL's 379.0 raw = 11.66 points is +128 %
     assert not (bad["return_ok"] or bad["length_ok"] or bad["replay_ok"] or bad["deterministic_ok"])
     assert not bad["spread_ok"]
-    # deterministic 46.0 + 10 raw = 46.3 points, 7.2 under a BC's 53.51 on D4RL's file; +250 raw: 53.7
+    # a BC of 53.51 ± 6 on D4RL's file, offsets −2.6 to +3.3 over the deterministic return: [50.11, 56.21]
+    assert bc_level_band("hopper-medium-v2") == pytest.approx((50.11, 56.21))
+    # deterministic 46.0 + 10 raw = 46.3 points; +250 raw: 53.7; +400 raw: 58.3, within 6 of 53.51 but a BC
+    # 3.3 over it would not be
     assert not ok["bc_level_ok"] and judge(_score(46.0, det_gap=250.0), "hopper", 400_000)["bc_level_ok"]
+    assert not judge(_score(46.0, det_gap=400.0), "hopper", 400_000)["bc_level_ok"]
     assert judge(_score(46.0, std=17.4), "hopper", 400_000)["spread_ok"]  # +49 %
     assert not judge(_score(46.0, std=5.8), "hopper", 400_000)["spread_ok"]  # −50.3 %
 

@@ -31,13 +31,16 @@ from cocoa_jax.networks import LOG_STD_MAX, LOG_STD_MIN
 GENERATOR_VERSION = "cocoa_jax-datasets-4"
 POLICY_DIR = pathlib.Path(__file__).resolve().parent / "policies"
 # Every recipe stays reachable: a version's policies. Earlier ones live in the repository, outside the
-# installed package, whose policy files are capped at MAX_SHIPPED_BYTES.
+# installed package, whose policy files are capped at MAX_SHIPPED_BYTES. An earlier version's folder keeps
+# only the files that differ from the version named in its BASE file, and takes the rest from there
+# (``resolve_policy_file``), so a version bump adds the files it changes, not a whole policy set.
 GENERATOR_VERSIONS = {
     GENERATOR_VERSION: POLICY_DIR,  # hopper's medium and medium-replay from a run at UTD 0.75 early
     "cocoa_jax-datasets-3": POLICY_DIR.parents[2] / "datasets" / "policies-v3",  # walker2d's expert by D4RL's
     "cocoa_jax-datasets-2": POLICY_DIR.parents[2] / "datasets" / "policies-v2",  # medium matched to D4RL v2's
     "cocoa_jax-datasets-1": POLICY_DIR.parents[2] / "datasets" / "policies-v1",  # medium = a third of the expert
 }
+BASE_FILE = "BASE"
 LAYERS = ("fc0", "fc1", "last_fc", "last_fc_log_std")
 MAX_SHIPPED_BYTES = 10 * 1024 * 1024  # issue: all shipped policy files < 10 MB
 
@@ -186,11 +189,46 @@ def policy_dir_for(generator_version: str = GENERATOR_VERSION) -> pathlib.Path:
     return path
 
 
+def resolve_policy_file(root: str | pathlib.Path, relative: str) -> pathlib.Path:
+    """``root/relative``, or, where ``root`` is an earlier version's folder that lacks it, the file of the
+    version its BASE file names (and so on down the chain); the path under ``root`` if none has it."""
+    here = pathlib.Path(root)
+    for _ in range(len(GENERATOR_VERSIONS)):
+        if (here / relative).exists() or not (here / BASE_FILE).is_file():
+            break
+        base = (here / BASE_FILE).read_text().strip()
+        if base not in GENERATOR_VERSIONS:
+            raise DatasetError(f"{here / BASE_FILE}: names {base!r}; expected one of {sorted(GENERATOR_VERSIONS)}")
+        here = GENERATOR_VERSIONS[base]
+    else:
+        raise DatasetError(f"{pathlib.Path(root) / BASE_FILE}: the BASE files form a cycle")
+    found = here / relative
+    return found if found.exists() else pathlib.Path(root) / relative
+
+
 def policy_paths(
     env: str, name: str, policy_dir: str | pathlib.Path | None = None
 ) -> tuple[pathlib.Path, pathlib.Path]:
+    """The npz and card of ``name`` (``resolve_policy_file``: from an earlier version's BASE where it lacks them)."""
     root = pathlib.Path(policy_dir) if policy_dir is not None else POLICY_DIR
-    return root / env / f"{name}.npz", root / env / f"{name}.json"
+    return resolve_policy_file(root, f"{env}/{name}.npz"), resolve_policy_file(root, f"{env}/{name}.json")
+
+
+def layer_over(old_dir: str | pathlib.Path, base_version: str) -> list[pathlib.Path]:
+    """Make ``old_dir`` (a whole policy set) a layer over ``base_version``: delete every file whose bytes
+    equal what ``base_version`` resolves the same name to, and write BASE. Returns the deleted files."""
+    old_dir, base_root = pathlib.Path(old_dir), policy_dir_for(base_version)
+    if (old_dir / BASE_FILE).exists():
+        raise DatasetError(f"{old_dir}: already a layer over {(old_dir / BASE_FILE).read_text().strip()!r}")
+    deleted = []
+    for path in sorted(p for p in old_dir.rglob("*") if p.is_file()):
+        relative = path.relative_to(old_dir).as_posix()
+        other = resolve_policy_file(base_root, relative)
+        if other.is_file() and other.read_bytes() == path.read_bytes():
+            path.unlink()
+            deleted.append(path)
+    (old_dir / BASE_FILE).write_text(base_version + "\n")
+    return deleted
 
 
 def save_policy(policy: NumpyPolicy, card: PolicyCard, policy_dir: str | pathlib.Path | None = None) -> pathlib.Path:

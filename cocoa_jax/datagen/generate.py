@@ -46,7 +46,7 @@ def generated_filename(task: Task, size: int | None, seed: int, generator_versio
 def load_replay_manifest(env: str, policy_dir=None) -> dict:
     """The shipped medium-replay recipe: ``segments`` = [{"policy": "random" | "replay_03", "steps": n}]."""
     root = pathlib.Path(policy_dir) if policy_dir is not None else policy_io.POLICY_DIR
-    path = root / env / REPLAY_MANIFEST
+    path = policy_io.resolve_policy_file(root, f"{env}/{REPLAY_MANIFEST}")
     if not path.is_file():
         raise PolicyNotShippedError(
             f"no medium-replay recipe for env {env!r}: expected {path} (written with the replay sequence by "
