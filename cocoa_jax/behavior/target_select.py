@@ -13,9 +13,10 @@ finer rule was published. This rule targets the files themselves, from :mod:`coc
    episode length within 20 % of D4RL's. Among those, the choice prefers a replay buffer (its env steps)
    within 20 % of D4RL's medium-replay size, then one whose training log previews D4RL's medium-replay
    episode count and return (:func:`buffer_prediction`), then a deterministic return at least the sampled
-   one (D4RL's signature: a deterministic BC beats its medium data), then a deterministic return within
-   ``BC_TOLERANCE`` of the score a BC reaches on D4RL's file (``BC_LEVEL``: a BC clones the mean action,
-   so it lands near that return), then a spread of returns within
+   one (D4RL's signature: a deterministic BC beats its medium data), then a deterministic return for which
+   a BC lands within ``BC_TOLERANCE`` of the score a BC reaches on D4RL's file (``bc_level_band``: a BC
+   clones the mean action, so it lands near that return, within the offsets we measured), then a spread of
+   returns within
    ``SPREAD_TOLERANCE`` of D4RL's (a medium that often falls and often runs far gives data that
    advantage-weighted learners exploit beyond D4RL's), then the mean nearest the target.
 
@@ -41,9 +42,8 @@ import numpy as np
 from cocoa_jax.behavior import policy_io
 from cocoa_jax.behavior.returns import numpy_policy_episodes
 from cocoa_jax.data.d4rl_targets import (
-    BC_LEVEL,
-    BC_TOLERANCE,
     RELATIVE_TOLERANCE,
+    bc_level_band,
     get_target,
     within_absolute,
     within_relative,
@@ -156,10 +156,11 @@ def judge(score: dict, env: str, env_steps: int, kind: str = "medium") -> dict:
     if kind == "expert":
         return checks
     replay = get_target(f"{env}-medium-replay-v2")
+    bc_low, bc_high = bc_level_band(target.task)
     return checks | {
         "replay_ok": within_relative(env_steps, replay.transitions, RELATIVE_TOLERANCE),
         "deterministic_ok": score["deterministic_return_mean"] >= score["return_mean"],
-        "bc_level_ok": within_absolute(score["deterministic_normalized"], BC_LEVEL[target.task], BC_TOLERANCE),
+        "bc_level_ok": bc_low <= score["deterministic_normalized"] <= bc_high,
         "spread_ok": within_relative(score["normalized_std"], target.normalized_std, SPREAD_TOLERANCE),
     }
 

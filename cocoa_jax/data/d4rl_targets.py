@@ -108,6 +108,16 @@ TARGETS: dict[str, D4RLTarget] = {
 # signature, since BC clones the behaviour policy's mean action and so scores near its deterministic return.
 BC_LEVEL: dict[str, float] = {"halfcheetah-medium-v2": 42.40, "hopper-medium-v2": 53.51, "walker2d-medium-v2": 63.23}
 BC_TOLERANCE = 6.0  # normalised points
+# A BC's last-10 score minus its medium policy's deterministic return, as our BC-signature runs measured it
+# (CORL's protocol, 4 seeds; DATASETS.md, "The BC signature"): -2.6 to +3.3 points over four medium files.
+BC_OVER_DETERMINISTIC = (-2.6, 3.3)
+
+
+def bc_level_band(task: str) -> tuple[float, float]:
+    """The deterministic returns of a medium policy whose BC lands within ``BC_TOLERANCE`` of ``BC_LEVEL``
+    for every offset in ``BC_OVER_DETERMINISTIC``."""
+    low, high = BC_OVER_DETERMINISTIC
+    return BC_LEVEL[task] - BC_TOLERANCE - low, BC_LEVEL[task] + BC_TOLERANCE - high
 
 
 def get_target(task: str) -> D4RLTarget:
