@@ -284,6 +284,14 @@ def test_an_earlier_version_folder_as_a_layer_over_the_next(tmp_path, monkeypatc
     assert policy_io.resolve_policy_file(old, "hopper/none.npz") == old / "hopper" / "none.npz"  # in no layer
     with pytest.raises(policy_io.DatasetError, match="already a layer over 'new'"):
         policy_io.layer_over(old, "new")
+    # a write goes into the layer itself, never into the version it reads through
+    actor = networks.make_actor(networks.NetConfig(hidden_dims=(8, 8)), 3)
+    policy = policy_io.policy_from_flax(actor.init(jax.random.key(0), jnp.zeros((1, 11))))
+    policy_io.save_policy(policy, policy_io.PolicyCard(env="hopper", name="a"), old)
+    assert (new / "hopper" / "a.npz").read_bytes() == b"x" and (old / "hopper" / "a.npz").is_file()
+    assert policy_io.load_policy("hopper", "a", old)[0].sha256() == policy.sha256()
+    (old / "hopper" / "a.npz").unlink()
+    (old / "hopper" / "a.json").unlink()
     (new / policy_io.BASE_FILE).write_text("old\n")
     with pytest.raises(policy_io.DatasetError, match="cycle"):
         policy_io.resolve_policy_file(old, "hopper/none.npz")

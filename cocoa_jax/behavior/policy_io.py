@@ -236,9 +236,11 @@ def layer_over(old_dir: str | pathlib.Path, base_version: str) -> list[pathlib.P
 
 
 def save_policy(policy: NumpyPolicy, card: PolicyCard, policy_dir: str | pathlib.Path | None = None) -> pathlib.Path:
-    """Write ``<dir>/<env>/<name>.npz`` (float32 weights) and ``<name>.json`` (the card)."""
-    npz, js = policy_paths(card.env, card.name, policy_dir)
-    return write_policy_files(npz, js, policy, card)
+    """Write ``<dir>/<env>/<name>.npz`` (float32 weights) and ``<name>.json`` (the card), in ``<dir>`` itself
+    even where it is a layer whose BASE version holds that name (``policy_paths`` resolves for reading)."""
+    root = pathlib.Path(policy_dir) if policy_dir is not None else POLICY_DIR
+    folder = root / card.env
+    return write_policy_files(folder / f"{card.name}.npz", folder / f"{card.name}.json", policy, card)
 
 
 def write_policy_files(npz: pathlib.Path, js: pathlib.Path, policy: NumpyPolicy, card: PolicyCard) -> pathlib.Path:
