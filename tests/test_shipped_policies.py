@@ -31,9 +31,14 @@ VERSIONED = [
 ]
 
 # The first 16 hex digits of a sha256 over every file one version's datasets read, per env: the expert, the
-# medium, the replay manifest and its segments' policies, cards included. Pinned before versions 1-4 became
+# medium, the replay manifest and its segments' policies, cards included. Pinned before versions 1-5 became
 # layers over the next version (policy_io.layer_over), so a layer that resolves to other bytes fails here.
 VERSION_DIGESTS = {
+    "cocoa_jax-datasets-6": {
+        "halfcheetah": "b40fa6ef02b5d5ee",
+        "hopper": "31a3d0962b5e42b8",
+        "walker2d": "be6f91dfb1c0b1e2",
+    },
     "cocoa_jax-datasets-5": {
         "halfcheetah": "b40fa6ef02b5d5ee",
         "hopper": "d533fb443c60fc98",
