@@ -133,16 +133,13 @@ def _evaluator(src: Sources, config: str, keys: dict) -> str:
 
 
 def _command_lines(rows: list[dict]) -> list[str]:
-    """One item per run, or per run of consecutive rows with the same command and ``how`` (one recipe over
-    several tasks or datasets), naming every row's files."""
-    groups: list[list[dict]] = []
+    """One item per run, or per set of rows with the same command and ``how`` (one recipe over several
+    tasks or datasets), in the order of their first row, naming every row's files."""
+    groups: dict[tuple[str, str], list[dict]] = {}
     for r in rows:
-        if groups and (groups[-1][0]["command"], groups[-1][0]["how"]) == (r["command"], r["how"]):
-            groups[-1].append(r)
-        else:
-            groups.append([r])
+        groups.setdefault((r["command"], r["how"]), []).append(r)
     out = []
-    for g in groups:
+    for g in groups.values():
         files = [
             f"`{r['summary']}`" + (f", best from `{Path(r['best']['curve']).name}`" if "best" in r else "") for r in g
         ]

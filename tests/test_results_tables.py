@@ -195,7 +195,8 @@ def test_a_curve_without_scores_is_named(tmp_path):
 
 
 def test_rows_of_one_recipe_share_one_command_item():
-    """Consecutive rows with the same command and how are one item naming each row's file; others stay apart."""
+    """Rows with the same command and how, consecutive or not, are one item naming each row's file, placed at
+    its first row; others stay apart."""
     row = {"command": "python -m experiments.train --task=<env>", "how": "One process"}
     rows = [
         {**row, "run": "S1", "summary": "a/summary.json"},
@@ -204,8 +205,7 @@ def test_rows_of_one_recipe_share_one_command_item():
         {**row, "run": "S4", "summary": "d/summary.json"},
     ]
     assert rt._command_lines(rows) == [
-        "- **S1**, **S2** `python -m experiments.train --task=<env>`. One process. "
-        "Numbers: S1 `a/summary.json`; S2 `b/summary.json`.",
+        "- **S1**, **S2**, **S4** `python -m experiments.train --task=<env>`. One process. "
+        "Numbers: S1 `a/summary.json`; S2 `b/summary.json`; S4 `d/summary.json`.",
         "- **S3** `python -m experiments.train --task=<env>`. Two processes. Numbers: `c/summary.json`.",
-        "- **S4** `python -m experiments.train --task=<env>`. One process. Numbers: `d/summary.json`.",
     ]
