@@ -73,7 +73,7 @@ else
   tar czf - "${EXCLUDE[@]}" --exclude='*.orbax-checkpoint-tmp*' $NAME | split -b 15M -d - "$OUT/$NAME.tgz.part"
   # The next slot receives the working tree, the wheels and these pieces: at most 64 MiB in all.
   PACKED=$(du -cb "$OUT/$NAME.tgz.part"* | tail -1 | cut -f1)
-  BESIDE=$(du -sb --exclude=runs_carry --exclude=__pycache__ "$ROOT" | cut -f1)
+  BESIDE=$(du -sb --exclude=runs_carry --exclude=__pycache__ --exclude=.git "$ROOT" | cut -f1)
   ROOM=$(( 64 * 1024 * 1024 - BESIDE ))
   [ "$PACKED" -gt "$ROOM" ] && echo "leg $NAME: packed run is $((PACKED / 1048576)) MiB, more than the \
 $((ROOM / 1048576)) MiB that one call can carry beside the working tree and the wheels" | tee -a "$LOG"
