@@ -119,23 +119,36 @@ def _row_terms(h, k_gemm, bias, scale, beta, mu, rho, z, dz, d):
     return a1[..., None, None], a2[..., None, None]
 
 
+def segment_cotangent(h, k_gemm, bias, scale, beta, mu, rho, dz, d) -> Array:
+    """e [2, R, N] in h's dtype: e_f = dz_N∘ĝ and e_g = dz_N∘f̂ (the cotangents of f̂ and ĝ; dz_N is dz [R, T]
+    spread over each segment), from y recomputed (``k_gemm``: the kernel in h's dtype). The backward's one
+    elementwise pass over the N-wide tensors."""
+    fg = _segments(scale, d)[:, None] * _normalised(h, k_gemm, bias, mu, rho, d) + _segments(beta, d)[:, None]
+    return (dz[None, ..., None] * fg[::-1]).reshape(*h.shape[:2], -1).astype(h.dtype)
+
+
 def _bwd(d, eps, res, dz):
-    """The N-wide work of the backward is one elementwise pass and three GEMMs per net, with no reduction
-    over an N-wide tensor. The pass forms e = dz_N∘ĝ (f's cotangent of f̂; g's is dz_N∘f̂) from the
-    recomputed y. With x̂ = ρ(hW_c + b_c) and dy = ρ(γ∘e − a1 − a2 x̂) (a1, a2 from :func:`_row_terms`),
-    every gradient follows from E = [ρh | ρ | 1]ᵀ e ([K + 2, N], one GEMM) and the GEMM e (W∘γ)ᵀ:
+    del eps  # only through ρ, which is saved
+    h, kernel, bias, scale, beta, mu, rho, _ = res
+    return grads_from_cotangent(
+        d, res, dz, segment_cotangent(h, kernel.astype(h.dtype), bias, scale, beta, mu, rho, dz, d)
+    )
+
+
+def grads_from_cotangent(d, res, dz, e):
+    """The gradients of (h, kernel, bias, scale, beta) from the forward's residuals ``res``, dz and e =
+    :func:`segment_cotangent`: three GEMMs per net, with no reduction over an N-wide tensor. With
+    x̂ = ρ(hW_c + b_c) and dy = ρ(γ∘e − a1 − a2 x̂) (a1, a2 from :func:`_row_terms`), every gradient follows
+    from E = [ρh | ρ | 1]ᵀ e ([K + 2, N], one GEMM) and the GEMM e (W∘γ)ᵀ:
 
         dβ = 1ᵀe,   dγ = Σ_k W_c∘(ρh)ᵀe + b_c∘ρᵀe,   dW = γ∘(ρh)ᵀe − hᵀ(ρa1)1ᵀ − (hᵀDh)W_c − (hᵀD1)b_cᵀ,
         db = γ∘ρᵀe − Σρa1 − (1ᵀDh)W_c − (1ᵀD1)b_c,   dh = ρ∘(e(W∘γ)ᵀ) − ρa1(Nw̄)ᵀ − Dh·NG − D·Nc,
 
     D = diag(ρ²a2); the rest are [R, K] and [K, K] products."""
-    del eps  # only through ρ, which is saved
     h, kernel, bias, scale, beta, mu, rho, z = res
     dt, n = mu.dtype, kernel.shape[-1]
     k_gemm = kernel.astype(h.dtype)
     a1, a2 = _row_terms(h, k_gemm, bias, scale, beta, mu, rho, z, dz, d)
-    fg = _segments(scale, d)[:, None] * _normalised(h, k_gemm, bias, mu, rho, d) + _segments(beta, d)[:, None]
-    e = (dz[None, ..., None] * fg[::-1]).reshape(*h.shape[:2], n).astype(h.dtype)
     hf = h.astype(dt)
     aug = jnp.concatenate([rho[..., None] * hf, rho[..., None], jnp.ones_like(rho)[..., None]], -1)
     big = jnp.matmul(jnp.swapaxes(aug.astype(h.dtype), -1, -2), e, preferred_element_type=dt)

@@ -48,7 +48,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from cocoa_jax.fused_bilinear import fused_bilinear_head
+from cocoa_jax.fused_bilinear_pallas import HEAD_IMPLS, head_impl
 from cocoa_jax.mixed_precision import low_precision_matmul
 
 Array = jax.Array
@@ -219,8 +219,10 @@ class BilinearBlock(nn.Module):
     ``fused_head``: the last f/g Linear, its LayerNorm and the product run as one custom-VJP function
     (:func:`cocoa_jax.fused_bilinear.fused_bilinear_head`: LN statistics from the K-wide input, y recomputed
     in the backward), with the same parameter tree; its GEMMs run in the compute dtype. Needs ``layernorm``;
-    ValueError otherwise. ``remat_head`` (the plain path): f, g and their product under ``nn.remat``, so the
-    backward recomputes the T·d-wide tensors instead of keeping them (one more forward of f and g).
+    ValueError otherwise. ``head_impl`` names its implementation (``fused_bilinear_pallas.head_impl``: "jnp",
+    XLA on any backend, the reference; "pallas", Mosaic GPU kernels, Hopper GPUs only). ``remat_head`` (the
+    plain path): f, g and their product under ``nn.remat``, so the backward recomputes the T·d-wide tensors
+    instead of keeping them (one more forward of f and g).
     """
 
     tr_hidden_dims: Sequence[int]
@@ -230,6 +232,7 @@ class BilinearBlock(nn.Module):
     dtype: Any = None
     fused_head: bool = False
     remat_head: bool = False
+    head_impl: str = "jnp"
 
     @nn.compact
     def __call__(self, u: Array, v: Array) -> Array:
@@ -254,7 +257,7 @@ class BilinearBlock(nn.Module):
             MLPHeadParams, variable_axes={"params": 0}, split_rngs={"params": True}, in_axes=0, out_axes=0, axis_size=2
         )(self.tr_hidden_dims, n, self.init_scheme, self.dtype, name="fg")
         h, kernel, bias, scale, beta = heads(uv)
-        return fused_bilinear_head(h, kernel, bias, scale, beta, self.embedding_dim, LN_EPS)
+        return head_impl(self.head_impl)(h, kernel, bias, scale, beta, self.embedding_dim, LN_EPS)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -279,6 +282,9 @@ class NetConfig:
     compute_dtype: str = "float32"
     # cocoa only: fuse the last f/g layer, its LayerNorm and the product (fused_bilinear.py); needs tr_layernorm
     fused_head: bool = False
+    # cocoa only, fused: the head's implementation, "jnp" (XLA, any backend; the default) or "pallas" (its z
+    # forward and e backward in one Mosaic GPU kernel each, Hopper GPUs only; fused_bilinear_pallas.py)
+    fused_head_impl: str = "jnp"
     # cocoa only, unfused: recompute f/g's T·d-wide outputs in the backward instead of storing them (memory)
     remat_head: bool = False
 
@@ -294,6 +300,12 @@ class NetConfig:
             )
         if self.fused_head and not self.tr_layernorm:
             raise ValueError("NetConfig.fused_head=True needs tr_layernorm=True (it fuses the LayerNorm)")
+        if self.fused_head_impl not in HEAD_IMPLS:
+            raise ValueError(
+                f"NetConfig.fused_head_impl={self.fused_head_impl!r}: expected one of {sorted(HEAD_IMPLS)}"
+            )
+        if self.fused_head_impl != "jnp" and not self.fused_head:
+            raise ValueError(f"NetConfig.fused_head_impl={self.fused_head_impl!r} needs fused_head=True")
         if self.fused_head and self.remat_head:
             raise ValueError("NetConfig.remat_head=True is for the unfused head (fused_head keeps no wide tensor)")
 
@@ -384,7 +396,15 @@ class Trunk(nn.Module):
             raise ValueError(f"anchor feature size {anchor.shape[-1]} != obs feature size {obs.shape[-1]}")
         delta = obs - anchor
         block = BilinearBlock(
-            c.tr_hidden_dims, c.embedding_dim, c.tr_layernorm, c.init, dt, c.fused_head, c.remat_head, name="bilinear"
+            c.tr_hidden_dims,
+            c.embedding_dim,
+            c.tr_layernorm,
+            c.init,
+            dt,
+            c.fused_head,
+            c.remat_head,
+            c.fused_head_impl,
+            name="bilinear",
         )
         z = block(_cat(delta, action), _cat(jnp.broadcast_to(anchor, delta.shape), action))
         return MLP(c.hidden_dims, None, c.layernorm, c.init, dt, name="mlp")(z).astype(jnp.float32)

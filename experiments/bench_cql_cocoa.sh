@@ -4,17 +4,20 @@
 #
 #   bash experiments/bench_cql_cocoa.sh OUT_DIR [ROW ...]
 #
-# ROW (default: all, in this order): f32, tf32, bf16, bf16_fused, tf32_fused, bf16_remat (one seed,
-# 2,000 updates), bf16_s4, bf16_fused_s4 (four seeds, 500 updates), prof_bf16, prof_bf16_fused (one seed,
-# 1,000 updates, traced with --profile_dir), bf16_xla_ws, bf16_xla_cudnn_ln (bf16 with one XLA:GPU flag on:
+# ROW (default: all, in this order): f32, tf32, bf16, bf16_fused, tf32_fused, bf16_remat, bf16_pallas,
+# tf32_pallas (one seed, 2,000 updates; *_pallas: the fused head's Mosaic GPU kernels), bf16_s4,
+# bf16_fused_s4, bf16_pallas_s4 (four seeds, 500 updates), prof_bf16, prof_bf16_fused (one seed,
+# 1,000 updates, traced with --profile_dir), prof_bf16_pallas, bf16_xla_ws, bf16_xla_cudnn_ln (bf16 with one XLA:GPU flag on:
 # Triton warp specialisation, cuDNN LayerNorm). Each writes OUT_DIR/<row>.json; with HLO=1 the profiled rows
 # also dump XLA's optimised HLO (to name the fusions in the trace), packed into OUT_DIR/<row>_hlo.tgz.
 set -u
 OUT=${1:?usage: bench_cql_cocoa.sh OUT_DIR [ROW ...]}; shift
-ALL="f32 tf32 bf16 bf16_fused tf32_fused bf16_remat bf16_s4 bf16_fused_s4 prof_bf16 prof_bf16_fused bf16_xla_ws bf16_xla_cudnn_ln"
+ALL="f32 tf32 bf16 bf16_fused tf32_fused bf16_remat bf16_pallas tf32_pallas bf16_s4 bf16_fused_s4 bf16_pallas_s4
+  prof_bf16 prof_bf16_fused prof_bf16_pallas bf16_xla_ws bf16_xla_cudnn_ln"
 ROWS=${*:-$ALL}
 mkdir -p "$OUT"
 BF16="--precision=bfloat16 --compute_dtype=bfloat16"
+PALLAS="--fused_head_impl=pallas"
 one() {
   local row=$1; shift
   echo "=== $row $(date +%T)"
@@ -38,10 +41,15 @@ for row in $ROWS; do
     bf16_fused) one bf16_fused --seeds=1 --updates=2000 --repeats=1 $BF16 --fused_head ;;
     tf32_fused) one tf32_fused --seeds=1 --updates=2000 --repeats=1 --precision=tensorfloat32 --fused_head ;;
     bf16_remat) one bf16_remat --seeds=1 --updates=2000 --repeats=1 $BF16 --remat_head ;;
+    bf16_pallas) one bf16_pallas --seeds=1 --updates=2000 --repeats=1 $BF16 --fused_head $PALLAS ;;
+    tf32_pallas) one tf32_pallas --seeds=1 --updates=2000 --repeats=1 --precision=tensorfloat32 --fused_head $PALLAS ;;
     bf16_s4) one bf16_s4 --seeds=4 --updates=500 --repeats=1 $BF16 ;;
     bf16_fused_s4) one bf16_fused_s4 --seeds=4 --updates=500 --repeats=1 $BF16 --fused_head ;;
+    bf16_pallas_s4) one bf16_pallas_s4 --seeds=4 --updates=500 --repeats=1 $BF16 --fused_head $PALLAS ;;
     prof_bf16) prof prof_bf16 --seeds=1 --updates=1000 --repeats=1 $BF16 --profile_dir=/tmp/prof ;;
     prof_bf16_fused) prof prof_bf16_fused --seeds=1 --updates=1000 --repeats=1 $BF16 --fused_head --profile_dir=/tmp/prof ;;
+    prof_bf16_pallas) prof prof_bf16_pallas --seeds=1 --updates=1000 --repeats=1 $BF16 --fused_head $PALLAS \
+      --profile_dir=/tmp/prof ;;
     bf16_xla_ws) XLA_FLAGS=--xla_gpu_experimental_enable_triton_warp_specialization=true \
       one bf16_xla_ws --seeds=1 --updates=2000 --repeats=1 $BF16 ;;
     bf16_xla_cudnn_ln) XLA_FLAGS=--xla_gpu_enable_cudnn_layer_norm=true \

@@ -78,6 +78,12 @@ flags.DEFINE_bool(
     "+COCOA: the bilinear block's last f/g layer, LayerNorm and product as one custom-VJP function "
     "(NetConfig.fused_head; its GEMMs in --compute_dtype)",
 )
+flags.DEFINE_enum(
+    "fused_head_impl",
+    "jnp",
+    ["jnp", "pallas"],
+    "with --fused_head: jnp (XLA) or pallas (Mosaic GPU kernels, Hopper only; NetConfig.fused_head_impl)",
+)
 flags.DEFINE_bool(
     "remat_head",
     False,
@@ -232,6 +238,7 @@ def _compiled_row(name, variant, num_seeds, cocoa, compile_s, flops, mem) -> dic
         "compile_only": True,
         "compute_dtype": FLAGS.compute_dtype,
         "fused_head": FLAGS.fused_head and cocoa,
+        "fused_head_impl": FLAGS.fused_head_impl if FLAGS.fused_head and cocoa else "jnp",
         "remat_head": FLAGS.remat_head and cocoa,
         "compile_s": compile_s,
         "gflop_per_update_all_seeds": None if flops is None else flops / 1e9,
@@ -251,7 +258,8 @@ def bench_one(name: str, variant: str, num_seeds: int) -> dict:
     precomputed = cocoa and FLAGS.anchor_mode == "precomputed"
     config = _config(name, cocoa, FLAGS.tiny, FLAGS.horizon, FLAGS.compute_dtype)
     if cocoa:
-        config = config.with_net(fused_head=FLAGS.fused_head, remat_head=FLAGS.remat_head)
+        impl = FLAGS.fused_head_impl if FLAGS.fused_head else "jnp"
+        config = config.with_net(fused_head=FLAGS.fused_head, fused_head_impl=impl, remat_head=FLAGS.remat_head)
     root = jax.random.PRNGKey(0)
     seed_keys = jax.random.split(root, num_seeds)
     data = _dataset(jax.random.fold_in(root, 1), FLAGS.dataset_size, obs_dim, act_dim)
@@ -323,6 +331,7 @@ def bench_one(name: str, variant: str, num_seeds: int) -> dict:
         "precision": FLAGS.precision,
         "compute_dtype": FLAGS.compute_dtype,
         "fused_head": FLAGS.fused_head and cocoa,
+        "fused_head_impl": FLAGS.fused_head_impl if FLAGS.fused_head and cocoa else "jnp",
         "remat_head": FLAGS.remat_head and cocoa,
         "unroll": FLAGS.unroll,
         "anchor_mode": FLAGS.anchor_mode if cocoa else None,
@@ -456,6 +465,7 @@ def _write(rows, dev) -> bool:
                 "precision",
                 "compute_dtype",
                 "fused_head",
+                "fused_head_impl",
                 "remat_head",
                 "compile_only",
                 "unroll",

@@ -224,6 +224,7 @@ def _bench_command(flags: dict, source: str, extra: str | None) -> str:
         "unroll": 1,
         "repeats": 3,
         "fused_head": False,
+        "fused_head_impl": "jnp",
         "remat_head": False,
         "task": "hopper-medium-v2",
         "rollout_length": None,

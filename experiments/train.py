@@ -71,6 +71,13 @@ flags.DEFINE_bool(
     "+COCOA: the bilinear block's last f/g layer, LayerNorm and product as one custom-VJP function "
     "(NetConfig.fused_head: no [rows, 8192] tensor kept for the backward)",
 )
+flags.DEFINE_enum(
+    "fused_head_impl",
+    "jnp",
+    ["jnp", "pallas"],
+    "+COCOA with --fused_head: jnp (XLA, any backend) or pallas (one Mosaic GPU kernel for the forward and one "
+    "for the backward's N-wide pass; Hopper GPUs only)",
+)
 flags.DEFINE_bool(
     "remat_head",
     False,
@@ -228,6 +235,7 @@ def run_fields() -> dict:
         dataset_size=FLAGS.dataset_size,
         compute_dtype=FLAGS.compute_dtype,
         fused_head=FLAGS.fused_head,
+        fused_head_impl=FLAGS.fused_head_impl,
         remat_head=FLAGS.remat_head,
         cocoa_pipeline=CocoaPipelineConfig(dynamics_max_epochs=FLAGS.dynamics_max_epochs),
         normalize_states=FLAGS.normalize_states,

@@ -15,7 +15,7 @@ EVAL_BACKENDS = ("auto", "mjx", "cpu")
 ANCHOR_MODES = ("rollout", "heuristic")
 # Fields added after runs were started: config.json records them only when they differ from their default,
 # so that those runs resume (their config.json lacks them).
-_LATER_FIELDS = {"cells": (), "anchor_mode": "rollout"}
+_LATER_FIELDS = {"cells": (), "anchor_mode": "rollout", "fused_head_impl": "jnp"}
 MODEL_BUFFER_FORMATS = ("rows", "replay")
 MIN_EVAL_GROUP = 10  # the floor of the automatic eval_group
 EVAL_BATCH = 1024  # episodes per evaluation call the automatic eval_group aims for
@@ -71,6 +71,7 @@ class TrainConfig:
     algo_overrides: tuple[tuple[str, Any], ...] = ()  # algorithm config fields, e.g. (("expectile", 0.8),)
     compute_dtype: str = "float32"  # network trunks: "float32" (reference) | "bfloat16" (mixed precision)
     fused_head: bool = False  # +COCOA: the bilinear block's last layer, LayerNorm and product fused (NetConfig)
+    fused_head_impl: str = "jnp"  # +COCOA, fused: "jnp" (XLA, any backend) | "pallas" (Mosaic GPU, Hopper only)
     remat_head: bool = False  # +COCOA, unfused: f/g's wide outputs recomputed in the backward (NetConfig)
     cocoa_pipeline: CocoaPipelineConfig = CocoaPipelineConfig()
     # +COCOA, MOPO, MOBILE: a run directory whose fitted models to reuse instead of fitting them again (they
@@ -198,7 +199,12 @@ class TrainConfig:
         cfg = algos.run_config(
             self.algo, self.task, self.cocoa, self.epochs, self.steps_per_epoch, **dict(self.algo_overrides)
         )
-        return cfg.with_net(compute_dtype=self.compute_dtype, fused_head=self.fused_head, remat_head=self.remat_head)
+        return cfg.with_net(
+            compute_dtype=self.compute_dtype,
+            fused_head=self.fused_head,
+            fused_head_impl=self.fused_head_impl,
+            remat_head=self.remat_head,
+        )
 
     def curve_group_size(self, actor_bytes: int = 0) -> int:
         """``eval_group``, or when None: enough snapshots for at least ``EVAL_BATCH`` episodes per call, at
