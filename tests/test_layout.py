@@ -16,6 +16,7 @@ LAYERS = (
     ("data",),
     ("envs",),
     ("fused_bilinear", "mixed_precision"),
+    ("fused_bilinear_pallas",),  # the fused head's Mosaic GPU kernels, over fused_bilinear
     ("networks",),
     ("dynamics",),
     ("cocoa",),
