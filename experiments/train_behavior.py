@@ -62,6 +62,12 @@ flags.DEFINE_enum(
     "closest to a third of the expert's return (version 1)",
 )
 flags.DEFINE_integer("medium_candidates", 6, "d4rl_target: checkpoints nearest the target scored in full")
+flags.DEFINE_bool(
+    "medium_replay_window",
+    False,
+    "d4rl_target: medium candidates only among checkpoints whose buffer is within 20 % of D4RL's "
+    "medium-replay size (the others' medium-replay files cannot pass)",
+)
 flags.DEFINE_integer(
     "medium_min_episodes", 100, "d4rl_target (medium and expert): least sampled-action episodes per candidate"
 )
@@ -152,6 +158,7 @@ def main(_):
                 candidates=FLAGS.medium_candidates,
                 min_episodes=FLAGS.medium_min_episodes,
                 max_standard_error=FLAGS.medium_max_se,
+                replay_window=FLAGS.medium_replay_window,
             ),
             keep_expert=FLAGS.keep_expert,
             expert_rule=FLAGS.expert_rule,

@@ -96,6 +96,31 @@ def test_preference_replay_size_then_deterministic_then_bc_level_then_spread_the
     assert _pick(scores, [400_000] * 3)[0] == 0
 
 
+def test_replay_window_scores_only_checkpoints_with_a_buffer_of_d4rls_size():
+    """hopper-medium-replay: 402,000 rows ± 20 % = [321,600, 482,400]. The window leaves out the nearest
+    screens whose buffers are too small or too large, fills the candidates from the rest, and scores the same
+    values (the window is not part of the scoring settings, so earlier full scores are reused)."""
+    scores = {0: _score(44.3), 1: _score(44.0), 2: _score(47.0), 3: _score(40.0), 4: _score(44.2)}
+    steps = [200_000, 320_000, 330_000, 480_000, 490_000]
+    screen = [{"checkpoint": i, "return_mean": scores[i]["return_mean"]} for i in range(5)]
+    seen = []
+
+    def fake(env, path, rule, workers):
+        seen.append(int(path))
+        return scores[int(path)]
+
+    rule = TargetRule(candidates=2, replay_window=True)
+    choice, table = pick_by_target("hopper", screen, [str(i) for i in range(5)], steps, rule, score_fn=fake)
+    assert sorted(seen) == [2, 3] and choice == 2  # 0, 1 and 4 are nearer the target, outside the window
+    assert all(r["replay_ok"] for r in table)
+    assert target_select.scoring_settings(rule) == target_select.scoring_settings(TargetRule())
+    with pytest.raises(NoCheckpointInBand, match="no checkpoint's buffer is within 20 %"):
+        pick_by_target("hopper", screen[:2], ["0", "1"], steps[:2], rule, score_fn=fake)
+    seen.clear()
+    pick_by_target("hopper", screen, [str(i) for i in range(5)], steps, TargetRule(candidates=2), score_fn=fake)
+    assert sorted(seen) == [0, 4]  # without the window: the two nearest screens
+
+
 def test_no_checkpoint_in_band_says_what_to_do():
     steps = [100_000, 200_000, 300_000, 400_000]
     crossing = {0: _score(20.0), 1: _score(38.0), 2: _score(52.0), 3: _score(80.0)}

@@ -64,6 +64,9 @@ class TargetRule:
     max_standard_error: float = 1.0  # normalised points
     deterministic_episodes: int = 20
     seed: int = 2000  # evaluation noise; the screen uses another stream
+    # medium: candidates only among the checkpoints whose buffer is of D4RL's medium-replay size (±20 %),
+    # so that no full score is spent on a medium whose medium-replay file cannot pass
+    replay_window: bool = False
 
 
 KINDS = ("medium", "expert")
@@ -78,8 +81,8 @@ class NoCheckpointInBand(RuntimeError):
 
 
 def scoring_settings(rule: TargetRule) -> dict:
-    """The fields that determine a candidate's score (not how many candidates are scored)."""
-    return {k: v for k, v in dataclasses.asdict(rule).items() if k != "candidates"}
+    """The fields that determine a candidate's score (not which candidates are scored)."""
+    return {k: v for k, v in dataclasses.asdict(rule).items() if k not in ("candidates", "replay_window")}
 
 
 def file_sha256(path: str) -> str:
@@ -206,7 +209,14 @@ def pick_by_target(
         raise ValueError(f"kind={kind!r}: expected one of {KINDS}")
     target = get_target(f"{env}-{kind}-v2").normalized_mean
     screened = np.array([normalized_score(env, e["return_mean"]) for e in screen])
-    order = np.argsort(np.abs(screened - target), kind="stable")[: rule.candidates]
+    distance = np.abs(screened - target)
+    if rule.replay_window and kind == "medium":
+        size = get_target(f"{env}-medium-replay-v2").transitions
+        fits = np.array([within_relative(s, size, RELATIVE_TOLERANCE) for s in env_steps])
+        if not fits.any():
+            raise NoCheckpointInBand(f"{env}: no checkpoint's buffer is within 20 % of D4RL's {size:,} rows", [])
+        distance = np.where(fits, distance, np.inf)
+    order = [j for j in np.argsort(distance, kind="stable")[: rule.candidates] if np.isfinite(distance[j])]
     settings = scoring_settings(rule)
     table = []
     for i in sorted(int(j) for j in order):
