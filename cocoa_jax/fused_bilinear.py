@@ -187,15 +187,21 @@ def fused_bilinear_head(h: Array, kernel: Array, bias: Array, scale: Array, beta
     or float64; ValueError otherwise) is the math dtype and z's; the GEMMs run in h's, which may also be
     bfloat16 (mixed precision, see the module docstring).
     """
+    return apply_head(_head, "fused_bilinear_head", h, kernel, bias, scale, beta, d, eps)
+
+
+def apply_head(head, name: str, h: Array, kernel: Array, bias: Array, scale: Array, beta: Array, d: int, eps: float):
+    """``head`` (a custom-VJP head on rows: h [2, R, K] in the GEMM dtype, parameters in the math dtype) on
+    :func:`fused_bilinear_head`'s arguments: checks their shapes (ValueError naming ``name``), flattens the
+    batch to rows, casts, and gives z back as [*batch, T]."""
     n = kernel.shape[-1]
     if h.shape[0] != 2 or kernel.shape[0] != 2 or n % d:
         raise ValueError(
-            f"fused_bilinear_head needs stacked f/g operands and N % d == 0, got h {h.shape}, "
-            f"kernel {kernel.shape}, d={d}"
+            f"{name} needs stacked f/g operands and N % d == 0, got h {h.shape}, kernel {kernel.shape}, d={d}"
         )
     dt = head_dtype(kernel, bias, scale, beta)
     gemm = jnp.dtype(h.dtype) if jnp.dtype(h.dtype) == jnp.bfloat16 else dt
     batch = h.shape[1:-1]
     rows = h.reshape(2, math.prod(batch), h.shape[-1]).astype(gemm)
-    z = _head(rows, kernel.astype(dt), bias.astype(dt), scale.astype(dt), beta.astype(dt), d, float(eps))
+    z = head(rows, kernel.astype(dt), bias.astype(dt), scale.astype(dt), beta.astype(dt), d, float(eps))
     return z.reshape(*batch, n // d)

@@ -1,4 +1,4 @@
-"""The fused bilinear head's forward as a Pallas Mosaic GPU kernel (Hopper): z without any [rows, N] tensor in HBM.
+"""The fused bilinear head's N-wide passes as Pallas Mosaic GPU kernels (Hopper): no [rows, N] y in HBM.
 
 :mod:`cocoa_jax.fused_bilinear` computes z_t = Σ_{n∈t} f̂_n ĝ_n with XLA, which writes y = hW + b ([rows, N]
 per net) to HBM and reads it back for the LayerNorm, the product and the segment sums; that traffic bounds
@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from collections.abc import Callable
 
 import jax
@@ -331,15 +330,13 @@ def segment_cotangent(h, k_gemm, bias, scale, beta, mu, rho, dz, d: int, tiling:
 def _fwd(h, kernel, bias, scale, beta, d, eps):
     """:func:`cocoa_jax.fused_bilinear._fwd` with z from the kernel: the same statistics and residuals, so
     that the backward's GEMMs are the jnp head's."""
-    if jnp.dtype(bias.dtype) != jnp.float32:
-        raise ValueError(f"the Pallas head computes in float32 (Mosaic GPU has no float64), got {bias.dtype}")
     k_gemm = kernel.astype(h.dtype)  # rounded once; the statistics use the same values
     mu, rho = fb.ln_stats(h.astype(bias.dtype), k_gemm.astype(bias.dtype), bias, eps)
     z = segment_product(h, k_gemm, bias, scale, beta, mu, rho, d)
     return z, (h, kernel, bias, scale, beta, mu, rho, z)
 
 
-def head_primal(h: Array, kernel: Array, bias: Array, scale: Array, beta: Array, d: int, eps: float) -> Array:
+def _head_primal(h: Array, kernel: Array, bias: Array, scale: Array, beta: Array, d: int, eps: float) -> Array:
     """The primal of :func:`cocoa_jax.fused_bilinear._head` (same arguments: h [2, R, K] in the GEMM dtype,
     float32 parameters) with the Mosaic GPU kernel for z [R, T]."""
     return _fwd(h, kernel, bias, scale, beta, d, eps)[0]
@@ -354,30 +351,20 @@ def _bwd(d, eps, res, dz):
     return fb.grads_from_cotangent(d, res, dz, e)
 
 
-_head = jax.custom_vjp(head_primal, nondiff_argnums=(5, 6))
+_head = jax.custom_vjp(_head_primal, nondiff_argnums=(5, 6))
 _head.defvjp(_fwd, _bwd)
 
 
 def fused_bilinear_head_pallas(
     h: Array, kernel: Array, bias: Array, scale: Array, beta: Array, d: int, eps: float
 ) -> Array:
-    """:func:`cocoa_jax.fused_bilinear.fused_bilinear_head` (same arguments, shapes and gradients) with the
-    forward in the Mosaic GPU kernel; float32 parameters only, h float32 or bfloat16 (the GEMM dtype).
-    Runs on Hopper GPUs, or on the CPU under ``plgpu.force_gpu_interpret_mode()``."""
-    n = kernel.shape[-1]
-    if h.shape[0] != 2 or kernel.shape[0] != 2 or n % d:
-        raise ValueError(
-            f"fused_bilinear_head_pallas needs stacked f/g operands and N % d == 0, got h {h.shape}, "
-            f"kernel {kernel.shape}, d={d}"
-        )
+    """:func:`cocoa_jax.fused_bilinear.fused_bilinear_head` (same arguments, shapes and gradients) with its
+    forward and its backward's N-wide pass in the Mosaic GPU kernel; float32 parameters only, h float32 or
+    bfloat16 (the GEMM dtype). Runs on Hopper GPUs, or on the CPU under ``plgpu.force_gpu_interpret_mode()``."""
     dt = fb.head_dtype(kernel, bias, scale, beta)
     if dt != jnp.float32:
         raise ValueError(f"the Pallas head computes in float32 (Mosaic GPU has no float64), got {dt}")
-    gemm = jnp.dtype(h.dtype) if jnp.dtype(h.dtype) == jnp.bfloat16 else dt
-    batch = h.shape[1:-1]
-    rows = h.reshape(2, math.prod(batch), h.shape[-1]).astype(gemm)
-    z = _head(rows, kernel.astype(dt), bias.astype(dt), scale.astype(dt), beta.astype(dt), d, float(eps))
-    return z.reshape(*batch, n // d)
+    return fb.apply_head(_head, "fused_bilinear_head_pallas", h, kernel, bias, scale, beta, d, eps)
 
 
 HEAD_IMPLS: dict[str, Callable[..., Array]] = {
@@ -388,7 +375,7 @@ HEAD_IMPLS: dict[str, Callable[..., Array]] = {
 
 def head_impl(name: str) -> Callable[..., Array]:
     """The fused head ``(h, kernel, bias, scale, beta, d, eps) -> z`` named ``name``: "jnp" (XLA; any
-    backend, float64 too) or "pallas" (forward in Mosaic GPU, Hopper only)."""
+    backend, float64 too) or "pallas" (Mosaic GPU kernels, Hopper only)."""
     try:
         return HEAD_IMPLS[name]
     except KeyError:

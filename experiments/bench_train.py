@@ -154,6 +154,11 @@ def _dataset(key, n: int, obs_dim: int, act_dim: int) -> Batch:
     )
 
 
+def _head_impl(cocoa: bool) -> str:
+    """--fused_head_impl where it applies (a fused +COCOA head), else the default (NetConfig refuses it)."""
+    return FLAGS.fused_head_impl if FLAGS.fused_head and cocoa else "jnp"
+
+
 def _make_step(alg, batch_size: int, precomputed: bool):
     """One update for all seeds: per-seed batches from the shared dataset, then vmap(update)."""
 
@@ -238,7 +243,7 @@ def _compiled_row(name, variant, num_seeds, cocoa, compile_s, flops, mem) -> dic
         "compile_only": True,
         "compute_dtype": FLAGS.compute_dtype,
         "fused_head": FLAGS.fused_head and cocoa,
-        "fused_head_impl": FLAGS.fused_head_impl if FLAGS.fused_head and cocoa else "jnp",
+        "fused_head_impl": _head_impl(cocoa),
         "remat_head": FLAGS.remat_head and cocoa,
         "compile_s": compile_s,
         "gflop_per_update_all_seeds": None if flops is None else flops / 1e9,
@@ -258,8 +263,9 @@ def bench_one(name: str, variant: str, num_seeds: int) -> dict:
     precomputed = cocoa and FLAGS.anchor_mode == "precomputed"
     config = _config(name, cocoa, FLAGS.tiny, FLAGS.horizon, FLAGS.compute_dtype)
     if cocoa:
-        impl = FLAGS.fused_head_impl if FLAGS.fused_head else "jnp"
-        config = config.with_net(fused_head=FLAGS.fused_head, fused_head_impl=impl, remat_head=FLAGS.remat_head)
+        config = config.with_net(
+            fused_head=FLAGS.fused_head, fused_head_impl=_head_impl(cocoa), remat_head=FLAGS.remat_head
+        )
     root = jax.random.PRNGKey(0)
     seed_keys = jax.random.split(root, num_seeds)
     data = _dataset(jax.random.fold_in(root, 1), FLAGS.dataset_size, obs_dim, act_dim)
@@ -331,7 +337,7 @@ def bench_one(name: str, variant: str, num_seeds: int) -> dict:
         "precision": FLAGS.precision,
         "compute_dtype": FLAGS.compute_dtype,
         "fused_head": FLAGS.fused_head and cocoa,
-        "fused_head_impl": FLAGS.fused_head_impl if FLAGS.fused_head and cocoa else "jnp",
+        "fused_head_impl": _head_impl(cocoa),
         "remat_head": FLAGS.remat_head and cocoa,
         "unroll": FLAGS.unroll,
         "anchor_mode": FLAGS.anchor_mode if cocoa else None,
