@@ -8,9 +8,9 @@ variant; model rollouts added from the row's ``rollout_s_per_1000_updates``) and
 ``experiments.bench_lanes`` rows (per-lane rates of a program of C cells, rollouts included). The cells
 are packed as ``sweep.lane_groups`` packs them (same algorithm, variant, env and static settings: MOPO's
 tasks of different h_r, or CQL+COCOA's medium-expert horizon, go apart). A group of k cells takes
-``updates / r`` with r the per-lane rate measured for the fewest cells ≥ k, else k one-cell runs in a row:
-both bound its time from above. IQL has no random-task entries in the paper (9 cells); evaluation and model
-fitting are not counted.
+the lesser of ``updates / r``, with r the per-lane rate measured for the fewest cells ≥ k, and k one-cell
+runs in a row: both bound its time from above. IQL has no random-task entries in the paper (9 cells);
+evaluation and model fitting are not counted.
 """
 
 from __future__ import annotations
@@ -57,12 +57,15 @@ def lane_rates(paths: list[str], seeds: int) -> dict[tuple[str, str, int], tuple
 
 def group_hours(algo, variant, k, updates, one, lanes) -> tuple[float, str]:
     """Hours of a group of ``k`` cells (see the module docstring) and where its rate came from."""
+    rate, src = one
+    in_a_row = k * updates / rate / 3600.0, src
     measured = sorted(c for (a, v, c) in lanes if (a, v) == (algo, variant) and c >= k)
     if k > 1 and measured:
+        # a program of more lanes than the group has is only an upper bound: it may be slower than the
+        # group's cells one after another (MOBILE at 2 cells against its 5-cell rate), so take the lesser
         rate, src = lanes[(algo, variant, measured[0])]
-        return updates / rate / 3600.0, f"{src}: {measured[0]} cells"
-    rate, src = one
-    return k * updates / rate / 3600.0, src
+        return min((updates / rate / 3600.0, f"{src}: {measured[0]} cells"), in_a_row)
+    return in_a_row
 
 
 def project(bench: list[str], lanes_paths: list[str], seeds: int, algo_names: list[str]) -> list[dict]:

@@ -38,6 +38,19 @@ def test_hours_follow_the_lane_groups_and_bound_unmeasured_groups_from_above(tmp
     assert rows[("iql", "cocoa")]["hours"] is None  # no row: not counted
 
 
+def test_a_group_never_costs_more_than_its_cells_one_after_another(tmp_path):
+    """A 5-lane rate bounds a 2-cell group from above, but so do two one-cell runs: the lesser counts."""
+    bench = _write(tmp_path / "bench.json", [{"algo": "mobile", "variant": "alone", "seeds": 4,
+                                              "updates_per_s_per_seed": 1000.0}])  # fmt: skip
+    lanes = _write(tmp_path / "lanes.json", [{"algo": "mobile", "variant": "alone", "seeds": 4, "cells": 5,
+                                              "updates_per_s_per_lane": 450.0}])  # fmt: skip
+    mobile = project_table.project([bench], [lanes], 4, ["mobile"])[0]
+    # the 5-lane program takes 3M / 450 = 6,667 s: more than a 2-cell group's 6,000 s in a row, less than 9,000
+    seconds = {1: 3000.0, 2: 6000.0, 3: 3e6 / 450}
+    assert {2, 3} <= set(mobile["groups"])  # both bounds are exercised
+    assert mobile["hours"] == pytest.approx(sum(seconds[k] for k in mobile["groups"]) / 3600)
+
+
 def test_the_command_prints_the_table_and_writes_its_json(tmp_path, capsys):
     bench = _write(
         tmp_path / "b.json", [{"algo": "iql", "variant": "alone", "seeds": 4, "updates_per_s_per_seed": 1e3}]
