@@ -2,6 +2,7 @@
 cases, cells read from run directories, and the tables rendered from them."""
 
 import json
+import pathlib
 import statistics
 
 import numpy as np
@@ -131,3 +132,14 @@ def test_grid_points_each_a_cell_table1_shows_the_defaults_else_the_best_point_m
     bad = _cell(tmp_path / "other", "bad", "mopo", True, "hopper-medium-v2", [1.0], cell={"overrides": ["x"]})
     with pytest.raises(pt.CellError, match="bad/summary.json: 'cell.overrides' must be"):
         pt.read_cell(bad / "summary.json", tmp_path / "other")
+
+
+def test_the_committed_table_is_the_committed_cells():
+    """docs/table1.md is generated from the full-length runs linked under benchmarks/table1."""
+    root = pathlib.Path(__file__).resolve().parents[1]
+    found = pt.read_cells(root / "benchmarks" / "table1")
+    assert found, "benchmarks/table1 links no run"
+    text = pt.render(pt.table_cells(found), 10_000, found)
+    assert (root / "docs" / "table1.md").read_text() == text, (
+        "run `python -m experiments.paper_table --results=benchmarks/table1 --out=docs/table1.md`"
+    )
