@@ -34,6 +34,11 @@ VERSIONED = [
 # medium, the replay manifest and its segments' policies, cards included. Pinned before versions 1-5 became
 # layers over the next version (policy_io.layer_over), so a layer that resolves to other bytes fails here.
 VERSION_DIGESTS = {
+    "cocoa_jax-datasets-8": {
+        "halfcheetah": "b40fa6ef02b5d5ee",
+        "hopper": "31a3d0962b5e42b8",
+        "walker2d": "4e6cdb498c0a8242",
+    },
     "cocoa_jax-datasets-7": {
         "halfcheetah": "b40fa6ef02b5d5ee",
         "hopper": "31a3d0962b5e42b8",

@@ -289,7 +289,9 @@ def test_ship_medium_beside_a_kept_expert(tmp_path, monkeypatch):
     again = select.select_and_ship(
         run, "hopper", policy_dir=root, replay_sequence=2, keep_expert=True, medium_checkpoint=2, reuse_evals=True
     )
-    assert again["medium"] == out["medium"] and again["replay"] == out["replay"] and not screened
+    assert "medium fixed at checkpoint 2" in again["medium"]["notes"]  # the card says it was not the rule's pick
+    same = lambda card: {k: v for k, v in card.items() if k != "notes"}  # noqa: E731
+    assert same(again["medium"]) == same(out["medium"]) and again["replay"] == out["replay"] and not screened
     with pytest.raises(ValueError, match="medium_checkpoint=7: expected 0..3"):
         select.select_and_ship(run, "hopper", policy_dir=root, medium_checkpoint=7, reuse_evals=True)
 

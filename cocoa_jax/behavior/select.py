@@ -302,7 +302,9 @@ def select_and_ship(
             old.unlink()  # a new run replaces the whole set, so replay.json never mixes runs
 
     stop_note = "" if keep_expert else _stop_note(expert, final)
-    notes = f"{stop_note}; medium rule {medium_rule}; expert rule {expert_rule}; evaluated in gymnasium C MuJoCo"
+    # a fixed medium says so: the rule's own pick from the same scores may be another checkpoint
+    how = f"medium rule {medium_rule}" if medium_checkpoint is None else f"medium fixed at checkpoint {medium}"
+    notes = f"{stop_note}; {how}; expert rule {expert_rule}; evaluated in gymnasium C MuJoCo"
 
     def ship(index: int, name: str) -> dict:
         return _ship_checkpoint(run_dir, env, index, name, evals[index], root, episodes, f"of {final}{notes}")
