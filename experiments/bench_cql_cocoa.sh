@@ -7,10 +7,11 @@
 # ROW (default: all, in this order): f32, tf32, bf16, bf16_fused, tf32_fused, bf16_remat, bf16_pallas,
 # tf32_pallas (one seed, 2,000 updates; *_pallas: the fused head's Mosaic GPU kernels), bf16_s4,
 # bf16_fused_s4, bf16_pallas_s4 (four seeds, 500 updates), prof_bf16, prof_bf16_fused (one seed,
-# 1,000 updates, traced with --profile_dir), prof_bf16_pallas, bf16_xla_ws, bf16_xla_cudnn_ln (bf16 with one XLA:GPU flag on:
-# Triton warp specialisation, cuDNN LayerNorm), bf16_pallas_cublas (the Mosaic GPU head with XLA's Triton GEMM
-# fusions off, so that the backward's GEMMs from the kernel's cotangent run in cuBLAS, as the jnp head's do). Each writes OUT_DIR/<row>.json; with HLO=1 the profiled rows
-# also dump XLA's optimised HLO (to name the fusions in the trace), packed into OUT_DIR/<row>_hlo.tgz.
+# 1,000 updates, traced with --profile_dir), prof_bf16_pallas, bf16_xla_ws, bf16_xla_cudnn_ln (bf16 with one
+# XLA:GPU flag on: Triton warp specialisation, cuDNN LayerNorm), bf16_pallas_cublas (the Mosaic GPU head with
+# XLA's Triton GEMM fusions off, so that the backward's GEMMs from the kernel's cotangent run in cuBLAS, as the
+# jnp head's do). Each writes OUT_DIR/<row>.json; with HLO=1 the profiled rows also dump XLA's optimised HLO (to
+# name the fusions in the trace), packed into OUT_DIR/<row>_hlo.tgz.
 set -u
 OUT=${1:?usage: bench_cql_cocoa.sh OUT_DIR [ROW ...]}; shift
 ALL="f32 tf32 bf16 bf16_fused tf32_fused bf16_remat bf16_pallas tf32_pallas bf16_s4 bf16_fused_s4 bf16_pallas_s4

@@ -134,12 +134,11 @@ def test_grid_points_each_a_cell_table1_shows_the_defaults_else_the_best_point_m
         pt.read_cell(bad / "summary.json", tmp_path / "other")
 
 
-def test_the_committed_table_is_the_committed_cells():
-    """docs/table1.md is generated from the full-length runs linked under benchmarks/table1."""
+def test_the_committed_table_is_the_committed_cells(tmp_path):
+    """docs/table1.md is what the documented command writes from the runs linked under benchmarks/table1."""
     root = pathlib.Path(__file__).resolve().parents[1]
-    found = pt.read_cells(root / "benchmarks" / "table1")
-    assert found, "benchmarks/table1 links no run"
-    text = pt.render(pt.table_cells(found), 10_000, found)
-    assert (root / "docs" / "table1.md").read_text() == text, (
+    assert pt.read_cells(root / "benchmarks" / "table1"), "benchmarks/table1 links no run"
+    assert pt.main([f"--results={root / 'benchmarks' / 'table1'}", f"--out={tmp_path / 'table1.md'}"]) == 0
+    assert (root / "docs" / "table1.md").read_text() == (tmp_path / "table1.md").read_text(), (
         "run `python -m experiments.paper_table --results=benchmarks/table1 --out=docs/table1.md`"
     )
