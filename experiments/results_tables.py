@@ -237,6 +237,18 @@ def _bench_command(flags: dict, source: str, extra: str | None) -> str:
     return " ".join(parts + [f"--out={Path(source).name}"])
 
 
+def _script_item(key: str, command: str, files: list[str]) -> str:
+    """The item of rows that one script call wrote, one file per row: ``dir/{a,b}.json`` when they share a folder."""
+    folders = {str(Path(f).parent) for f in files}
+    if len(files) > 1 and len(folders) == 1:
+        stems = ",".join(Path(f).stem for f in files)
+        numbers = f"{folders.pop()}/{{{stems}}}.json"
+    else:
+        numbers = ", ".join(files)
+    how = "each row one `experiments.bench_train` process, flags in the script"
+    return f"- **{key}** `{command}`: {how}. Numbers: `{numbers}`."
+
+
 def _precision(p: str, dtype: str) -> str:
     name = PRECISIONS.get(p, p)
     return f"{name} + {PRECISIONS.get(dtype, dtype)} activations" if dtype != "float32" else name
@@ -265,6 +277,7 @@ class _Speed:
         self.rates: dict[str, float] = {}
         self.commands: dict[str, str] = {}
         self.bench_keys: dict[str, str] = {}
+        self.bench_files: dict[str, list[str]] = {}
 
     def authors_row(self, r: dict) -> list[str]:
         v, a = r["value_in_manifest"], self.sec["authors"]
@@ -315,8 +328,17 @@ class _Speed:
             return self.src.get(f, key, sel)
 
         self.rates[r["id"]] = get(k["per_seed"])
-        if f not in self.bench_keys:
-            key = self.bench_keys[f] = f"B{len(self.bench_keys) + 1}"
+        # Rows one script call wrote (``command``: the call) share one item; others name their own file's.
+        group = r.get("command", f)
+        if group not in self.bench_keys:
+            self.bench_keys[group] = f"B{len(self.bench_keys) + 1}"
+            self.bench_files[group] = []
+        key = self.bench_keys[group]
+        if f not in self.bench_files[group]:
+            self.bench_files[group].append(f)
+        if "command" in r:
+            self.commands[key] = _script_item(key, r["command"], self.bench_files[group])
+        elif key not in self.commands:
             cmd = _bench_command(self.src.get(f, k["flags"]), f, r.get("command_extra"))
             self.commands[key] = f"- **{key}** `{cmd}`. Numbers: `{f}`."
         device = str(self.src.get(f, k["card"])).removeprefix("gpu ")
@@ -331,7 +353,7 @@ class _Speed:
             f"`{r['commit']}`",
             f"{r.get('what', 'bench')}, {get(k['updates']):,} updates",
             "",
-            f"**{self.bench_keys[f]}**",
+            f"**{key}**",
         ]
 
     def target(self, r: dict) -> str:

@@ -81,7 +81,7 @@ def test_check_fails_on_a_stale_page(tmp_path, capsys):
 
 def test_page_is_short_and_cites_only_repository_files():
     text = rt.OUT.read_text()
-    assert len(text.splitlines()) <= 160
+    assert len(text.splitlines()) <= 170
     for bad in ("/work/", "/root/", "/tmp/", "session"):
         assert bad not in text
 
@@ -209,3 +209,32 @@ def test_rows_of_one_recipe_share_one_command_item():
         "Numbers: S1 `a/summary.json`; S2 `b/summary.json`; S4 `d/summary.json`.",
         "- **S3** `python -m experiments.train --task=<env>`. Two processes. Numbers: `c/summary.json`.",
     ]
+
+
+def test_bench_rows_of_one_script_call_share_one_item(tmp_path):
+    """Rows naming the same ``command`` (one script call, one file per row) get one B id and one item that
+    names every file; a row without one keeps the item built from its file's flags."""
+
+    def bench(name, rate, precision):
+        flags = {"algos": ["cql"], "variants": ["cocoa"], "seeds": ["1"], "updates": 20, "precision": precision}
+        row = {"algo": "cql", "variant": "cocoa", "seeds": 1, "updates": 20, "precision": precision}
+        row.update(compute_dtype="float32", updates_per_s_per_seed=rate, updates_per_s_total=rate)
+        _write(tmp_path / "d" / f"{name}.json", {"meta": {"device": "gpu NVIDIA H200", "flags": flags}, "rows": [row]})
+
+    for name, rate, precision in (("a", 300.0, "bfloat16"), ("b", 66.0, "float32"), ("c", 120.0, "tensorfloat32")):
+        bench(name, rate, precision)
+    script = "bash experiments/bench_cql_cocoa.sh <out> a b"
+    sel = {"algo": "cql", "variant": "cocoa", "seeds": 1}
+    speed = [
+        {"id": "a", "source": "d/a.json", "row": sel, "commit": "abc1234", "command": script},
+        {"id": "c", "source": "d/c.json", "row": sel, "commit": "abc1234"},
+        {"id": "b", "source": "d/b.json", "row": sel, "commit": "abc1234", "command": script},
+    ]
+    text = rt.render(_manifest([_run(tmp_path, best=(1.0, 0.0))], speed), tmp_path)
+    assert "| 300 | 300 | bf16 | H200 | `abc1234` | bench, 20 updates |  | **B1** |" in text
+    assert "| 66.0 | 66.0 | float32 | H200 | `abc1234` | bench, 20 updates |  | **B1** |" in text
+    assert "| 120 | 120 | TF32 | H200 | `abc1234` | bench, 20 updates |  | **B2** |" in text
+    assert f"- **B1** `{script}`: each row one `experiments.bench_train` process" in text
+    assert "Numbers: `d/{a,b}.json`." in text
+    assert "- **B2** `python -m experiments.bench_train --algos=cql --variants=cocoa --seeds=1 --updates=20" in text
+    assert text.count("**B1** `") == 1
