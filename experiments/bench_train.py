@@ -18,7 +18,7 @@ analysis counts its body once), achieved TFLOP/s, the program's memory (``compil
 the device's peak bytes in use so far (``memory_stats()['peak_bytes_in_use']``, monotone over the run).
 
 CPU check:  python -m experiments.bench_train --tiny --seeds=1,2 --updates=20 --repeats=1
-GPU:        PYTHONPATH=/tmp/site:. python -m experiments.bench_train --out=bench.json
+GPU:        python -m experiments.bench_train --out=bench.json   (wheels on PYTHONPATH as in BUILD.md)
 """
 
 from __future__ import annotations

@@ -51,6 +51,7 @@ class Cell:
     data_sha256: str | None = None  # of the transitions trained on (cells on different data do not compare)
     overrides: tuple[tuple[str, Any], ...] = ()  # the grid point's algorithm config fields; () = the defaults
     picked_from: int = 0  # > 0: the best of this many grid points, shown in Table 1 for the task
+    provenance: tuple[str | None, str | None, str | None] = (None, None, None)  # command, commit, card
 
     @property
     def key(self) -> tuple[str, str, str]:
@@ -97,7 +98,23 @@ def read_cell(path: Path, root: Path) -> Cell:
         curve=_curve(path.parent / "metrics.jsonl"),
         data_sha256=(s.get("data") or {}).get("sha256"),
         overrides=_overrides(s.get("cell") or {}, rel),
+        provenance=_provenance(s, path.parent / "provenance.json", rel),
     )
+
+
+def _provenance(summary: dict, beside: Path, rel: str) -> tuple[str | None, str | None, str | None]:
+    """What made the cell: the sweep records command, commit and card in its summary; a run trained with
+    ``experiments.train`` carries them in a ``provenance.json`` beside it. The summary's keys win."""
+    extra: dict = {}
+    if beside.is_file():
+        try:
+            extra = json.loads(beside.read_text())
+        except json.JSONDecodeError as e:
+            raise CellError(f"{rel}: provenance.json beside it is not JSON ({e})") from e
+        if not isinstance(extra, dict):
+            raise CellError(f"{rel}: provenance.json beside it must be an object with command, commit, card")
+    pick = {k: summary.get(k, extra.get(k)) for k in ("command", "commit", "card")}
+    return pick["command"], pick["commit"], pick["card"]
 
 
 def _overrides(cell: dict, rel: str) -> tuple[tuple[str, Any], ...]:
@@ -333,6 +350,7 @@ def cells_list(found: list[Cell]) -> list[str]:
     rows = []
     for c in sorted(found, key=_order):
         curve = "" if c.curve is None else f"{len(c.curve[0])} evaluations"
+        command, commit, card = ("" if v is None else v for v in c.provenance)
         rows.append(
             [
                 NAMES[c.algo] + _VARIANT_NAMES[c.variant] + ("" if not c.overrides else f" ({c.point})"),
@@ -344,9 +362,13 @@ def cells_list(found: list[Cell]) -> list[str]:
                 curve,
                 "" if c.data_sha256 is None else f"`{c.data_sha256[:12]}`",
                 f"`{c.source}`",
+                f"`{commit}`" if commit else "",
+                card,
+                f"`{command}`" if command else "",
             ]
         )
     header = ["cell", "task", "seeds", "complete", "epochs", "last k", "curve", "data sha256", "summary"]
+    header += ["commit", "card", "command"]
     return table_lines(header, rows)
 
 

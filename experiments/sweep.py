@@ -12,6 +12,8 @@ makes the tables.
 
 from __future__ import annotations
 
+import sys
+
 from absl import app, flags
 
 from experiments import train as train_cli
@@ -62,6 +64,17 @@ def _grid() -> dict[str, list]:
     return grid
 
 
+def _command(argv: list[str]) -> str:
+    """The command line ``argv`` for the results, with absolute paths (machine-specific) as <FLAG>."""
+    import os
+
+    args = []
+    for arg in argv[1:]:
+        name, sep, value = arg.partition("=")
+        args.append(f"{name}=<{name.lstrip('-')}>" if sep and os.path.isabs(value) else arg)
+    return " ".join(["python -m experiments.sweep", *args])
+
+
 def main(argv):
     del argv
     if FLAGS.workdir is None:
@@ -79,7 +92,9 @@ def main(argv):
         if FLAGS.dataset is None:
             for task in tasks:
                 train_cli.generate_dataset(task)
-        out = sweep.run_sweep(base, todo, FLAGS.workdir, time_budget_s=FLAGS.time_budget_s, lanes=FLAGS.lanes)
+        out = sweep.run_sweep(
+            base, todo, FLAGS.workdir, time_budget_s=FLAGS.time_budget_s, lanes=FLAGS.lanes, command=_command(sys.argv)
+        )
     except DatasetError as e:  # a bad or mismatched dataset: the message names file, key and expectation
         raise SystemExit(f"error: {e}") from None
     except ValueError as e:

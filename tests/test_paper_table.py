@@ -77,6 +77,41 @@ def test_cells_from_run_directories_and_their_errors(tmp_path):
         pt.load_cells(tmp_path / "nothing")
 
 
+def test_cells_list_names_each_cells_command_commit_and_card(tmp_path):
+    root = tmp_path / "results"
+    # a sweep cell carries them in its summary; a run of experiments.train in a provenance.json beside it
+    _cell(
+        root,
+        "swept",
+        "bc",
+        False,
+        "hopper-medium-v2",
+        [50.0],
+        command="python -m experiments.sweep --algos=bc",
+        commit="abc1234",
+        card="gpu NVIDIA H200",
+    )
+    linked = _cell(root, "linked", "iql", False, "hopper-medium-v2", [60.0], commit="fromsummary")
+    (linked / "provenance.json").write_text(
+        json.dumps({"command": "python -m experiments.train --algo=iql", "commit": "ignored", "card": "H100"})
+    )
+    bare = _cell(root, "bare", "cql", False, "hopper-medium-v2", [55.0])
+    cells = {c.algo: c for c in pt.read_cells(root)}
+    assert cells["bc"].provenance == ("python -m experiments.sweep --algos=bc", "abc1234", "gpu NVIDIA H200")
+    assert cells["iql"].provenance == ("python -m experiments.train --algo=iql", "fromsummary", "H100")
+    assert cells["cql"].provenance == (None, None, None)
+    listed = "\n".join(pt.cells_list(list(cells.values())))
+    assert listed.splitlines()[0].endswith("| summary | commit | card | command |")
+    assert "| `bare/summary.json` |  |  |  |" in listed
+    assert "| `linked/summary.json` | `fromsummary` | H100 | `python -m experiments.train --algo=iql` |" in listed
+    (bare / "provenance.json").write_text("[1, 2]")
+    with pytest.raises(pt.CellError, match="bare/summary.json: provenance.json beside it must be an object"):
+        pt.read_cells(root)
+    (bare / "provenance.json").write_text("{")
+    with pytest.raises(pt.CellError, match="bare/summary.json: provenance.json beside it is not JSON"):
+        pt.read_cells(root)
+
+
 def test_tables_from_cells(tmp_path):
     root = tmp_path / "results"
     _cell(root, "iql", "iql", False, "hopper-medium-v2", [64.0, 66.0], curve=[(10, [50.0, 52.0]), (20, [64.0, 66.0])])

@@ -2,6 +2,8 @@
 cells, and a real two-cell study whose results experiments.paper_table reads."""
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -86,7 +88,7 @@ def test_stop_resume_skip_and_model_reuse(tmp_path):
     # MOPO+COCOA fits its own models: MOPO alone's forward ensemble is not enough for +COCOA
     assert fake.calls[1] == ("mopo-cocoa-hopper-medium-v2", None)
 
-    again = sweep.run_sweep({"num_seeds": 2}, todo, tmp_path, progress=False, train_fn=fake)
+    again = sweep.run_sweep({"num_seeds": 2}, todo, tmp_path, progress=False, train_fn=fake, command="python -m x")
     assert again.skipped == ["mopo-alone-hopper-medium-v2", "mopo-cocoa-hopper-medium-v2"]
     assert again.done == ["cql-alone-hopper-medium-v2", "cql-cocoa-hopper-medium-v2"] and not again.left
     # the interrupted cell resumed (called again, same directory); CQL+COCOA reads its transitions as
@@ -99,6 +101,9 @@ def test_stop_resume_skip_and_model_reuse(tmp_path):
     assert result["config"]["num_seeds"] == 2 and result["run"] == "runs/mopo-cocoa-hopper-medium-v2"
     assert {"commit", "card", "jax"} <= set(result) and "workdir" not in result
     assert (tmp_path / "results" / "mopo-cocoa-hopper-medium-v2" / "metrics.jsonl").exists()
+    assert "command" not in result  # none given; a cell finished by the second call records its command
+    cql = json.loads((tmp_path / "results" / "cql-alone-hopper-medium-v2" / "summary.json").read_text())
+    assert cql["command"] == "python -m x"
 
 
 def test_models_reused_by_a_later_cell_of_the_same_data(tmp_path):
@@ -165,3 +170,12 @@ def test_a_lane_study_packs_cells_into_one_program_and_cuts_each_cells_result(tm
     ):
         for k, v in r_alone["metrics"].items():
             np.testing.assert_allclose(r_lane["metrics"][k], v, rtol=2e-5, atol=1e-6)
+
+
+def test_the_sweep_records_its_command_without_machine_paths():
+    code = (
+        "from experiments import sweep; "
+        "print(sweep._command(['sweep.py', '--algos=bc', '--workdir=/abs/study', '--dataset=rel/x.hdf5', '--lanes']))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == ("python -m experiments.sweep --algos=bc --workdir=<workdir> --dataset=rel/x.hdf5 --lanes")

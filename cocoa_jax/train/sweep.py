@@ -203,7 +203,9 @@ class _Models:
         return None if src is None else str(src)
 
 
-def _write_result(dest: pathlib.Path, run_dir: pathlib.Path, cell: Cell, cfg: TrainConfig, summary: dict) -> None:
+def _write_result(
+    dest: pathlib.Path, run_dir: pathlib.Path, cell: Cell, cfg: TrainConfig, summary: dict, command: str | None
+) -> None:
     """The cell's result: the curve first, then the summary, whose presence marks the cell done. A lane
     group's cell gets its own lanes of the group's curve (``summary["lane_group"]["lanes"]``)."""
     dest.mkdir(parents=True, exist_ok=True)
@@ -222,6 +224,8 @@ def _write_result(dest: pathlib.Path, run_dir: pathlib.Path, cell: Cell, cfg: Tr
     cell_record = {k: jsonable(v) for k, v in dataclasses.asdict(cell).items() if k != "overrides" or v}
     record.update(cell=cell_record, variant=cell.variant, config=cfg.record(), run=f"runs/{run_dir.name}")
     record.update(_provenance())
+    if command is not None:
+        record["command"] = command
     atomic_write_json(dest / "summary.json", record)
 
 
@@ -256,11 +260,13 @@ def run_sweep(
     progress: bool = True,
     train_fn: Callable[..., dict] | None = None,
     lanes: bool = False,
+    command: str | None = None,
 ) -> SweepOutcome:
     """Train the cells of ``todo`` in order (``base``: the TrainConfig fields they share, see
     :func:`cell_config`), skipping those with a result; stop at the first run the time budget interrupts
     (it resumes on the next call). ``lanes``: the cells left are packed into lane groups
-    (:func:`lane_groups`), one program each. Returns the cells done now, skipped, and left."""
+    (:func:`lane_groups`), one program each. ``command``: the command line, recorded in each result.
+    Returns the cells done now, skipped, and left."""
     if train_fn is None:
         from cocoa_jax.train.loop import train as train_fn
     workdir = pathlib.Path(workdir).expanduser()
@@ -295,7 +301,9 @@ def run_sweep(
             stopped = name
             break
         for j, cell in enumerate(group):
-            _write_result(results / cell.name, run_dir, cell, cell_config(base, cell), _cell_summary(summary, j, group))
+            _write_result(
+                results / cell.name, run_dir, cell, cell_config(base, cell), _cell_summary(summary, j, group), command
+            )
             done.append(cell.name)
     left_cells = [c.name for c in todo if not (results / c.name / "summary.json").exists()]
     return SweepOutcome(done, skipped, stopped, left_cells)
