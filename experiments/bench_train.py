@@ -307,24 +307,38 @@ def bench_one(name: str, variant: str, num_seeds: int) -> dict:
         if FLAGS.compile_only:
             return _compiled_row(name, variant, num_seeds, cocoa, compile_s, flops_per_update, mem)
 
-        # Warm-up (first execution). Its metrics, the mean over the first --updates updates from the initial
-        # state, are the ones reported: the timed runs continue from it, so theirs depend on --repeats.
-        states, first = compiled(states, data, anchors, run_keys)
-        jax.block_until_ready((states, first))
-        times = []
-        for r in range(FLAGS.repeats):
-            keys = jax.vmap(lambda k: jax.random.fold_in(k, 10 + r))(seed_keys)  # noqa: B023
-            t0 = time.perf_counter()
-            states, m = compiled(states, data, anchors, keys)
-            jax.block_until_ready((states, m))
-            times.append(time.perf_counter() - t0)
-
+        states, first, m, times = _timed_runs(compiled, states, data, anchors, run_keys, seed_keys)
         trace = None
         if FLAGS.profile_dir:
             trace = _profile(compiled, states, data, anchors, seed_keys, f"{name}_{variant}_S{num_seeds}")
 
+    timing = dict(compile_s=compile_s, precompute_s=precompute_s if precomputed else None, times=times)
+    return _row(name, variant, num_seeds, cocoa, alg, timing, flops_per_update, mem, (first, m), trace, rollout)
+
+
+def _timed_runs(compiled, states, data, anchors, run_keys, seed_keys):
+    """The warm-up (first execution), then --repeats timed runs. The warm-up's metrics, the mean over the
+    first --updates updates from the initial state, are the ones reported: the timed runs continue from it,
+    so theirs depend on --repeats."""
+    states, first = compiled(states, data, anchors, run_keys)
+    jax.block_until_ready((states, first))
+    times, m = [], first
+    for r in range(FLAGS.repeats):
+        keys = jax.vmap(lambda k: jax.random.fold_in(k, 10 + r))(seed_keys)  # noqa: B023
+        t0 = time.perf_counter()
+        states, m = compiled(states, data, anchors, keys)
+        jax.block_until_ready((states, m))
+        times.append(time.perf_counter() - t0)
+    return states, first, m, times
+
+
+def _row(name, variant, num_seeds, cocoa, alg, timing, flops_per_update, mem, metrics, trace, rollout) -> dict:
+    """One timed row of the table and the JSON."""
+    obs_dim, act_dim = DIMS[FLAGS.env]
+    first, last = metrics
+    times = timing["times"]
     best = min(times)
-    finite = bool(all(np.isfinite(np.asarray(v)).all() for d in (first, m) for v in d.values()))
+    finite = bool(all(np.isfinite(np.asarray(v)).all() for d in (first, last) for v in d.values()))
     row = {
         "algo": name,
         "variant": variant,
@@ -343,8 +357,8 @@ def bench_one(name: str, variant: str, num_seeds: int) -> dict:
         "anchor_mode": FLAGS.anchor_mode if cocoa else None,
         "horizon": FLAGS.horizon if cocoa else None,
         "tiny": FLAGS.tiny,
-        "compile_s": compile_s,
-        "precompute_anchors_s": precompute_s if precomputed else None,
+        "compile_s": timing["compile_s"],
+        "precompute_anchors_s": timing["precompute_s"],
         "run_s": best,
         "run_s_all": times,
         "updates_per_s_per_seed": FLAGS.updates / best,
