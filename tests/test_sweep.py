@@ -179,3 +179,19 @@ def test_the_sweep_records_its_command_without_machine_paths():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == ("python -m experiments.sweep --algos=bc --workdir=<workdir> --dataset=rel/x.hdf5 --lanes")
+
+
+def test_a_sweep_reads_its_provenance_once_when_it_starts(tmp_path, monkeypatch):
+    # the commit checked out while a long sweep runs is not the code that ran: every cell of one call
+    # carries what was there at its start
+    reads = iter(range(1, 100))
+    monkeypatch.setattr(sweep, "_provenance", lambda: {"commit": f"c{next(reads)}", "card": "cpu cpu", "jax": "x"})
+    todo = sweep.cells(["bc", "iql"], ["alone"], ["hopper-medium-v2"])
+    sweep.run_sweep({"num_seeds": 2}, todo, tmp_path, progress=False, train_fn=FakeTrain())
+    commits = {json.loads((tmp_path / "results" / c.name / "summary.json").read_text())["commit"] for c in todo}
+    assert commits == {"c1"}
+    # the real one names this checkout's commit, marked +dirty where tracked files differ from it
+    here = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    monkeypatch.undo()
+    if here:
+        assert sweep._provenance()["commit"].split("+")[0] == here

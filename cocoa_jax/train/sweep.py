@@ -152,18 +152,21 @@ def _fitted(run_dir: pathlib.Path) -> bool:
 
 
 def _provenance() -> dict[str, Any]:
+    """The code and card a result comes from, read when the sweep starts (the commit checked out later need
+    not be the one that ran); ``+dirty`` marks tracked files changed since that commit."""
     import jax
 
-    try:
-        commit = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"],
-            capture_output=True,
-            text=True,
-            check=True,
-            cwd=pathlib.Path(__file__).resolve().parent,
-        ).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        commit = None
+    here = pathlib.Path(__file__).resolve().parent
+
+    def git(*args: str) -> str | None:
+        try:
+            return subprocess.run(["git", *args], capture_output=True, text=True, check=True, cwd=here).stdout.strip()
+        except (OSError, subprocess.CalledProcessError):
+            return None
+
+    commit = git("rev-parse", "--short", "HEAD")
+    if commit is not None and git("status", "--porcelain", "--untracked-files=no"):
+        commit += "+dirty"
     dev = jax.devices()[0]
     return {"commit": commit, "card": f"{dev.platform} {dev.device_kind}", "jax": jax.__version__}
 
@@ -204,7 +207,7 @@ class _Models:
 
 
 def _write_result(
-    dest: pathlib.Path, run_dir: pathlib.Path, cell: Cell, cfg: TrainConfig, summary: dict, command: str | None
+    dest: pathlib.Path, run_dir: pathlib.Path, cell: Cell, cfg: TrainConfig, summary: dict, made_by: dict
 ) -> None:
     """The cell's result: the curve first, then the summary, whose presence marks the cell done. A lane
     group's cell gets its own lanes of the group's curve (``summary["lane_group"]["lanes"]``)."""
@@ -223,9 +226,7 @@ def _write_result(
     record = {k: v for k, v in summary.items() if k != "workdir"}  # no machine path in a result
     cell_record = {k: jsonable(v) for k, v in dataclasses.asdict(cell).items() if k != "overrides" or v}
     record.update(cell=cell_record, variant=cell.variant, config=cfg.record(), run=f"runs/{run_dir.name}")
-    record.update(_provenance())
-    if command is not None:
-        record["command"] = command
+    record.update(made_by)
     atomic_write_json(dest / "summary.json", record)
 
 
@@ -272,6 +273,7 @@ def run_sweep(
     workdir = pathlib.Path(workdir).expanduser()
     runs, results = workdir / "runs", workdir / "results"
     start, models = time.monotonic(), _Models()
+    made_by = _provenance() | ({} if command is None else {"command": command})
     for cell in todo:  # fits already on disk, from an earlier call
         models.add(cell_config(base, cell), runs / cell.name)
     skipped = [c.name for c in todo if (results / c.name / "summary.json").exists()]
@@ -302,7 +304,7 @@ def run_sweep(
             break
         for j, cell in enumerate(group):
             _write_result(
-                results / cell.name, run_dir, cell, cell_config(base, cell), _cell_summary(summary, j, group), command
+                results / cell.name, run_dir, cell, cell_config(base, cell), _cell_summary(summary, j, group), made_by
             )
             done.append(cell.name)
     left_cells = [c.name for c in todo if not (results / c.name / "summary.json").exists()]
