@@ -52,6 +52,7 @@ class Cell:
     overrides: tuple[tuple[str, Any], ...] = ()  # the grid point's algorithm config fields; () = the defaults
     picked_from: int = 0  # > 0: the best of this many grid points, shown in Table 1 for the task
     provenance: tuple[str | None, str | None, str | None] = (None, None, None)  # command, commit, card
+    eval_episodes: int | None = None  # per seed and evaluation
 
     @property
     def key(self) -> tuple[str, str, str]:
@@ -99,7 +100,17 @@ def read_cell(path: Path, root: Path) -> Cell:
         data_sha256=(s.get("data") or {}).get("sha256"),
         overrides=_overrides(s.get("cell") or {}, rel),
         provenance=_provenance(s, path.parent / "provenance.json", rel),
+        eval_episodes=_eval_episodes(s, path.parent / "config.json"),
     )
+
+
+def _eval_episodes(summary: dict, config: Path) -> int | None:
+    """Episodes per seed and evaluation: from a sweep's summary, else the trainer's config.json beside it."""
+    train = summary.get("config")
+    if train is None and config.is_file():
+        train = json.loads(config.read_text()).get("train")
+    n = (train or {}).get("eval_episodes")
+    return None if n is None else int(n)
 
 
 def _provenance(summary: dict, beside: Path, rel: str) -> tuple[str | None, str | None, str | None]:
@@ -359,6 +370,7 @@ def cells_list(found: list[Cell]) -> list[str]:
                 "yes" if c.complete else "**no**",
                 "" if c.epochs is None else str(c.epochs),
                 "" if c.last_k is None else str(c.last_k),
+                "" if c.eval_episodes is None else str(c.eval_episodes),
                 curve,
                 "" if c.data_sha256 is None else f"`{c.data_sha256[:12]}`",
                 f"`{c.source}`",
@@ -367,7 +379,7 @@ def cells_list(found: list[Cell]) -> list[str]:
                 f"`{command}`" if command else "",
             ]
         )
-    header = ["cell", "task", "seeds", "complete", "epochs", "last k", "curve", "data sha256", "summary"]
+    header = ["cell", "task", "seeds", "complete", "epochs", "last k", "episodes", "curve", "data sha256", "summary"]
     header += ["commit", "card", "command"]
     return table_lines(header, rows)
 
@@ -409,7 +421,8 @@ def render(cells: dict, n_boot: int = 10_000, found: list[Cell] | None = None) -
     lines = [
         "# COCOA's Table 1, reproduced",
         "",
-        "D4RL v2 normalised score: per seed, the mean of the last k epochs' evaluations; each cell mean ± std "
+        "D4RL v2 normalised score: per seed, the mean of the last k epochs' evaluations (each over the episodes "
+        "per seed the cells table gives); each cell mean ± std "
         "over seeds (population std), the paper's Table 1 value in brackets. `*`: the run is not complete. "
         "`‡`: the best of the task's grid points (see the grid table), picked on the score it reports.",
         "",

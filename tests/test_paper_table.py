@@ -96,13 +96,18 @@ def test_cells_list_names_each_cells_command_commit_and_card(tmp_path):
         json.dumps({"command": "python -m experiments.train --algo=iql", "commit": "ignored", "card": "H100"})
     )
     bare = _cell(root, "bare", "cql", False, "hopper-medium-v2", [55.0])
+    (bare / "config.json").write_text(json.dumps({"train": {"eval_episodes": 10}}))  # the trainer's, beside it
+    _cell(root, "cfg", "mopo", False, "hopper-medium-v2", [1.0], config={"eval_episodes": 20})  # a sweep's
     cells = {c.algo: c for c in pt.read_cells(root)}
     assert cells["bc"].provenance == ("python -m experiments.sweep --algos=bc", "abc1234", "gpu NVIDIA H200")
     assert cells["iql"].provenance == ("python -m experiments.train --algo=iql", "fromsummary", "H100")
     assert cells["cql"].provenance == (None, None, None)
+    assert (cells["cql"].eval_episodes, cells["mopo"].eval_episodes, cells["bc"].eval_episodes) == (10, 20, None)
     listed = "\n".join(pt.cells_list(list(cells.values())))
-    assert listed.splitlines()[0].endswith("| summary | commit | card | command |")
-    assert "| `bare/summary.json` |  |  |  |" in listed
+    assert listed.splitlines()[0].endswith(
+        "| last k | episodes | curve | data sha256 | summary | commit | card | command |"
+    )
+    assert "| CQL | hopper-medium | 1 | yes |  | 10 | 10 |  |  | `bare/summary.json` |  |  |  |" in listed
     assert "| `linked/summary.json` | `fromsummary` | H100 | `python -m experiments.train --algo=iql` |" in listed
     (bare / "provenance.json").write_text("[1, 2]")
     with pytest.raises(pt.CellError, match="bare/summary.json: provenance.json beside it must be an object"):
