@@ -168,7 +168,8 @@ def _provenance() -> dict[str, Any]:
     if commit is not None and git("status", "--porcelain", "--untracked-files=no"):
         commit += "+dirty"
     dev = jax.devices()[0]
-    return {"commit": commit, "card": f"{dev.platform} {dev.device_kind}", "jax": jax.__version__}
+    card = "CPU" if dev.platform == "cpu" else dev.device_kind  # e.g. "NVIDIA H100 80GB HBM3"
+    return {"commit": commit, "card": card, "jax": jax.__version__}
 
 
 @dataclasses.dataclass(frozen=True)
