@@ -21,6 +21,11 @@
 #    the run with only its newest step checkpoint. Copy those into runs_carry/ for the next slot.
 set -u
 NAME=$1; SECONDS_TOTAL=$2; shift 2
+# A model-based run's checkpoint would hold its model buffer's rows (hopper at 4 seeds: 0.5-2 GB), more than
+# a slot can ship: it keeps the record of its last rollouts instead, unless the flags say otherwise.
+if [[ " $* " =~ " --algo="(mopo|mobile)" " ]] && [[ "$*" != *--model_buffer_checkpoint* ]]; then
+  set -- "$@" --model_buffer_checkpoint=replay
+fi
 T0=$(date +%s)
 ROOT=$(pwd)
 OUT=${OUT:?set OUT to the folder to ship back}
@@ -69,6 +74,14 @@ else
   LAST=$(echo "$STEPS" | tail -1)
   EXCLUDE=()
   for s in $STEPS; do [ "$s" != "$LAST" ] && EXCLUDE+=(--exclude=$NAME/checkpoints/steps/$s); done
+  # What comes back from a slot is at most 64 MiB: a larger run is not packed (that would only cost the
+  # slot minutes); it stays on this machine, where the same command resumes it while the machine is held.
+  SIZE=$(du -sb "${EXCLUDE[@]}" --exclude="*.orbax-checkpoint-tmp*" $NAME 2>/dev/null | cut -f1)
+  if [ "${SIZE:-0}" -gt $(( 64 * 1024 * 1024 )) ]; then
+    echo "leg $NAME: not packed: the run is $((SIZE / 1048576)) MiB, more than the 64 MiB a slot ships" | tee -a "$LOG"
+    ls -la "$OUT"
+    exit 0
+  fi
   # (orbax writes into *.orbax-checkpoint-tmp* and renames when done: a killed save leaves only that)
   tar czf - "${EXCLUDE[@]}" --exclude='*.orbax-checkpoint-tmp*' $NAME | split -b 15M -d - "$OUT/$NAME.tgz.part"
   # The next slot receives the working tree, the wheels and these pieces: at most 64 MiB in all.

@@ -95,13 +95,15 @@ def replay_starts(record: RingBuffer, capacity: int) -> np.ndarray | None:
 
 @functools.lru_cache(maxsize=8)
 def make_regenerate(algo: algos.Algorithm):
-    """``regenerate(agent[S], record[S], starts[S], data, empty[S]) -> model ring[S]``: the rollouts of the
-    record from ``starts`` on, run again in order into the empty ring (one compiled, vmapped call)."""
+    """``regenerate(agent[S], record[S], starts[S], data, empty[S], lo, hi) -> model ring[S]``: the rollouts
+    of the record from ``starts`` on, run again in order into the empty ring (one compiled, vmapped call).
+    It runs the chronological positions [lo, hi) only (static: the earliest start and the longest record
+    over the seeds); a seed's positions outside its own [start, size) are masked, pushes that write nothing."""
     collect = algo.collect
     assert collect is not None and collect.with_policy is not None  # a replayable model-based algorithm
     rollout, with_policy = collect.rollout, collect.with_policy
 
-    def one_seed(agent, record: RingBuffer, start, data, empty: RingBuffer):
+    def one_seed(agent, record: RingBuffer, start, data, empty: RingBuffer, lo: int, hi: int):
         recs = jax.tree.map(lambda x: x[_chronological(record)], record.data)
         ring = empty.replace(ptr=recs["ptr"][start], size=recs["size"][start])
 
@@ -111,10 +113,15 @@ def make_regenerate(algo: algos.Algorithm):
             rows, valid = rollout(with_policy(agent, rec["policy"]), data, key)
             return ring_push(ring, rows, valid & (i >= start) & (i < record.size)), None
 
-        ring, _ = jax.lax.scan(body, ring, (jnp.arange(record.capacity), recs))
+        needed = jax.tree.map(lambda x: x[lo:hi], recs)
+        ring, _ = jax.lax.scan(body, ring, (jnp.arange(lo, hi), needed))
         return ring
 
-    return jax.jit(jax.vmap(one_seed, in_axes=(0, 0, 0, None, 0)))
+    def regenerate_seeds(agent, record, starts, data, empty, lo: int, hi: int):
+        seed = functools.partial(one_seed, lo=lo, hi=hi)
+        return jax.vmap(seed, in_axes=(0, 0, 0, None, 0))(agent, record, starts, data, empty)
+
+    return jax.jit(regenerate_seeds, static_argnames=("lo", "hi"))
 
 
 def _slots(rings: RingBuffer) -> int:
@@ -146,7 +153,8 @@ def regenerate(algo: algos.Algorithm, agent, record: RingBuffer, data, empty: Ri
     starts = replay_starts(record, _slots(empty))
     if starts is None:
         raise ValueError("model buffer: the checkpoint's rollout record cannot rebuild the ring it claims to")
-    ring = make_regenerate(algo)(agent, record, jnp.asarray(starts), data, empty)
+    lo, hi = int(starts.min()), int(np.asarray(record.size).max())
+    ring = make_regenerate(algo)(agent, record, jnp.asarray(starts), data, empty, lo=lo, hi=hi)
     exact = np.array_equal(np.asarray(fingerprint(ring)), np.asarray(meta["fingerprint"], np.float32), equal_nan=True)
     if not exact:
         log.warning(
