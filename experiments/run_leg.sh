@@ -18,7 +18,9 @@
 #    transfer can carry).
 # 4. Ships the run to $OUT: if complete, NAME_small.tgz (logs, summary, plot; no checkpoints) and
 #    NAME_models.tgz (its fitted COCOA models, if any); otherwise NAME.tgz.partNN, 15 MiB pieces of
-#    the run with only its newest step checkpoint. Copy those into runs_carry/ for the next slot.
+#    the run with only its newest step checkpoint. Copy those into runs_carry/ for the next slot. A run
+#    larger than the 64 MiB a slot ships is not packed; it resumes only on this machine while it is held.
+#    MOPO and MOBILE get --model_buffer_checkpoint=replay unless the flags choose (BUILD.md gives sizes).
 set -u
 NAME=$1; SECONDS_TOTAL=$2; shift 2
 # A model-based run's checkpoint would hold its model buffer's rows (hopper at 4 seeds: 0.5-2 GB), more than
