@@ -74,6 +74,11 @@ if [ -f $NAME/summary.json ]; then
 else
   STEPS=$(ls $NAME/checkpoints/steps 2>/dev/null | grep -E '^[0-9]+$' | sort -n)
   LAST=$(echo "$STEPS" | tail -1)
+  if [ -z "$LAST" ]; then
+    echo "leg $NAME: nothing packed: the run saved no step checkpoint (see $LOG)" | tee -a "$LOG"
+    ls -la "$OUT"
+    exit 0
+  fi
   EXCLUDE=()
   for s in $STEPS; do [ "$s" != "$LAST" ] && EXCLUDE+=(--exclude=$NAME/checkpoints/steps/$s); done
   # What comes back from a slot is at most 64 MiB: a larger run is not packed (that would only cost the
@@ -88,7 +93,14 @@ else
   tar czf - "${EXCLUDE[@]}" --exclude='*.orbax-checkpoint-tmp*' $NAME | split -b 15M -d - "$OUT/$NAME.tgz.part"
   # The next slot receives the working tree, the wheels and these pieces: at most 64 MiB in all.
   PACKED=$(du -cb "$OUT/$NAME.tgz.part"* | tail -1 | cut -f1)
-  BESIDE=$(du -sb --exclude=runs_carry --exclude=__pycache__ --exclude=.git "$ROOT" | cut -f1)
+  # What travels is the files git does not ignore, plus the carried wheels (.whl); a local .venv or runs/
+  # does not. Without git (a copy of the tree), everything under the root but runs_carry is counted.
+  if BESIDE=$(cd "$ROOT" && { git ls-files -co --exclude-standard -z -- . ':!runs_carry' 2>/dev/null; \
+      find .whl -type f -print0 2>/dev/null; } | du -cb --files0-from=- 2>/dev/null | tail -1 | cut -f1) \
+      && [ -n "$BESIDE" ] && git -C "$ROOT" rev-parse --git-dir > /dev/null 2>&1; then :
+  else
+    BESIDE=$(du -sb --exclude=runs_carry --exclude=__pycache__ --exclude=.git "$ROOT" | cut -f1)
+  fi
   ROOM=$(( 64 * 1024 * 1024 - BESIDE ))
   [ "$PACKED" -gt "$ROOM" ] && echo "leg $NAME: packed run is $((PACKED / 1048576)) MiB, more than the \
 $((ROOM / 1048576)) MiB that one call can carry beside the working tree and the wheels" | tee -a "$LOG"
