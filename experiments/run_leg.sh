@@ -21,7 +21,16 @@
 #    the run with only its newest step checkpoint. Copy those into runs_carry/ for the next slot. A run
 #    larger than the 64 MiB a slot ships is not packed; it resumes only on this machine while it is held.
 #    MOPO and MOBILE get --model_buffer_checkpoint=replay unless the flags choose (BUILD.md gives sizes).
+#    A run too large for one call beside the working tree and the wheels (a 4-seed MOPO or MOBILE run: ~35
+#    MiB) travels over two calls to the same warm machine: the first carries some pieces and runs
+#    `bash experiments/run_leg.sh --stage`, which copies runs_carry/* to /tmp/runs_carry (the machine's
+#    disk, kept while it is held); the slot, in the next call, carries the rest and reads both folders.
 set -u
+STAGE=/tmp/runs_carry
+if [ "${1:-}" = "--stage" ]; then
+  mkdir -p $STAGE && cp -v runs_carry/* $STAGE/ && exit 0
+  echo "run_leg --stage: nothing in runs_carry/ to stage"; exit 1
+fi
 NAME=$1; SECONDS_TOTAL=$2; shift 2
 # A model-based run's checkpoint would hold its model buffer's rows (hopper at 4 seeds: 0.5-2 GB), more than
 # a slot can ship: it keeps the record of its last rollouts instead, unless the flags say otherwise.
@@ -47,11 +56,17 @@ print(t.env.name, t.kind, t.d4rl_filename)") || { echo "bad TASK=$TASK"; exit 1;
   fi
 fi
 sha256sum "$DS" | tee -a "$LOG"
-for carried in runs_carry/*.tgz; do
+for carried in $STAGE/*.tgz runs_carry/*.tgz; do
   [ -f "$carried" ] && tar xzf "$carried" -C /tmp/runs
 done
-if [ ! -d /tmp/runs/$NAME ] && ls runs_carry/$NAME.tgz.part* > /dev/null 2>&1; then
-  cat runs_carry/$NAME.tgz.part* | tar xz -C /tmp/runs && echo "restored $NAME from runs_carry" | tee -a "$LOG"
+# The pieces in piece order, wherever each came (this call's runs_carry/ or an earlier call's stage).
+PARTS=$(ls $STAGE/$NAME.tgz.part* runs_carry/$NAME.tgz.part* 2>/dev/null | awk -F/ '{print $NF "\t" $0}' \
+  | sort -u -k1,1 | cut -f2)
+if [ ! -d /tmp/runs/$NAME ] && [ -n "$PARTS" ]; then
+  N=$(echo "$PARTS" | wc -l); LASTPART=$(echo "$PARTS" | tail -1); LASTPART=${LASTPART##*part}
+  [ $((10#$LASTPART + 1)) -ne "$N" ] && { echo "leg $NAME: pieces missing: $N of $((10#$LASTPART + 1))" \
+    | tee -a "$LOG"; exit 1; }
+  cat $PARTS | tar xz -C /tmp/runs && echo "restored $NAME from $N pieces" | tee -a "$LOG"
 fi
 BUDGET=$(( SECONDS_TOTAL - ($(date +%s) - T0) - MARGIN ))
 echo "leg $NAME: training budget ${BUDGET} s on $(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null || echo cpu)" | tee -a "$LOG"
@@ -103,6 +118,7 @@ else
   fi
   ROOM=$(( 64 * 1024 * 1024 - BESIDE ))
   [ "$PACKED" -gt "$ROOM" ] && echo "leg $NAME: packed run is $((PACKED / 1048576)) MiB, more than the \
-$((ROOM / 1048576)) MiB that one call can carry beside the working tree and the wheels" | tee -a "$LOG"
+$((ROOM / 1048576)) MiB that one call can carry beside the working tree and the wheels: carry it over two \
+calls (--stage, see this script's header)" | tee -a "$LOG"
 fi
 ls -la "$OUT"
