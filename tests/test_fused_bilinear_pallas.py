@@ -260,6 +260,7 @@ def test_netconfig_checks_the_head_impl():
         NetConfig(cocoa=True, fused_head_impl="pallas")
 
 
+@pytest.mark.slow  # ~18 s; the kernels' own full-size lowering tests run in the suite
 def test_cql_cocoa_update_with_the_pallas_head_lowers_for_cuda():
     """The whole CQL+COCOA update at the paper's widths (hopper, batch 256 × 31 actions, 2 critics, 2 seeds
     vmapped, precomputed anchors) with ``fused_head_impl="pallas"`` traces and lowers for CUDA on the CPU:
