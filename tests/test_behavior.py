@@ -116,6 +116,7 @@ def test_updates_schedule_by_hand_and_its_checks():
             _tiny_cfg(updates_schedule=bad).validate()
 
 
+@pytest.mark.slow  # ~25 s; only regenerating the behaviour policies uses a UTD schedule
 def test_updates_schedule_runs_its_chunks_with_their_counts_and_old_runs_resume(tmp_path):
     """A scheduled run's first chunks are those of a run at the scheduled count (bitwise); later ones
     differ; a run whose config.json predates the field resumes."""

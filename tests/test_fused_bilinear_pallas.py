@@ -219,6 +219,7 @@ def test_head_impl_and_argument_checks():
         fbp.fused_bilinear_head_pallas(*ops, 24, LN_EPS)
 
 
+@pytest.mark.slow  # ~20 s; the kernels' forward and gradients against the jnp head stay in the suite
 def test_critic_with_the_pallas_head_matches_the_jnp_head():
     """NetConfig.fused_head_impl="pallas" in a CQL-style critic ensemble (two critics vmapped, 9 rows
     padded to a row block): same parameter tree, Q values and gradients as the jnp head, to float32

@@ -320,6 +320,7 @@ print(json.dumps(out))
 """
 
 
+@pytest.mark.slow  # ~26 s in a subprocess; the bf16 head's own tests (test_fused_bilinear.py) stay in the suite
 def test_bfloat16_trunk_matches_float32_and_keeps_float32_params():
     """Mixed precision: same params (float32), outputs within bf16 rounding of the float32 network,
     float32 grads. Runs in a subprocess with the XLA:CPU flag the bf16 path needs."""

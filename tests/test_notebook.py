@@ -21,6 +21,7 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 NOTEBOOK = REPO / "notebooks" / "explore_cocoa.ipynb"
 
 
+@pytest.mark.slow  # ~60 s, a tenth of the suite: `make test-all` runs it
 def test_notebook_runs_tiny_and_writes_both_summaries(tmp_path, monkeypatch):
     workdir = tmp_path / "runs"
     # The kernel inherits this environment (and with it the suite's fast-compile XLA_FLAGS).
