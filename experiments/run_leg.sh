@@ -110,9 +110,9 @@ else
   PACKED=$(du -cb "$OUT/$NAME.tgz.part"* | tail -1 | cut -f1)
   # What travels is the files git does not ignore, plus the carried wheels (.whl); a local .venv or runs/
   # does not. Without git (a copy of the tree), everything under the root but runs_carry is counted.
-  if BESIDE=$(cd "$ROOT" && { git ls-files -co --exclude-standard -z -- . ':!runs_carry' 2>/dev/null; \
-      find .whl -type f -print0 2>/dev/null; } | du -cb --files0-from=- 2>/dev/null | tail -1 | cut -f1) \
-      && [ -n "$BESIDE" ] && git -C "$ROOT" rev-parse --git-dir > /dev/null 2>&1; then :
+  if git -C "$ROOT" rev-parse --git-dir > /dev/null 2>&1; then
+    BESIDE=$(cd "$ROOT" && { git ls-files -co --exclude-standard -z -- . ':!runs_carry'; \
+      find .whl -type f -print0 2>/dev/null; } | du -cb --files0-from=- | tail -1 | cut -f1)
   else
     BESIDE=$(du -sb --exclude=runs_carry --exclude=__pycache__ --exclude=.git "$ROOT" | cut -f1)
   fi
