@@ -193,7 +193,7 @@ class RunLogger:
     def _flat(self, row: dict, seed: int) -> dict[str, Any]:
         out = {"epoch": row["epoch"], "seed": seed}
         out.update({k: v[seed] for k, v in row["metrics"].items()})
-        for key in ("score", "return"):
+        for key in ("score", "return", "length"):
             out[key] = row[key][seed] if key in row else ""
         return out
 

@@ -63,6 +63,7 @@ def _assert_lanes_equal_cells_alone(group: TrainConfig, tmp_path, compare_states
             assert ("score" in r_group) == ("score" in r_alone)
             if "score" in r_alone:  # the learning curve's epochs (the last k are scored in the summary)
                 np.testing.assert_allclose(r_group["score"][lanes], r_alone["score"], rtol=1e-4)
+                np.testing.assert_allclose(r_group["length"][lanes], r_alone["length"], rtol=1e-4)
         cell = summary["cells"][c]
         assert cell["task"] == alone_cfg.task and cell["lanes"] == [c * s, (c + 1) * s]
         np.testing.assert_allclose(cell["last_k_score_per_seed"], alone["last_k_score_per_seed"], rtol=1e-4)

@@ -23,9 +23,9 @@ def test_without_tensorboardx_the_jsonl_and_csv_logs_are_still_written(tmp_path,
     assert _log(tmp_path) == ["metrics.csv", "metrics.jsonl"]
     assert json.loads((tmp_path / "metrics.jsonl").read_text()) == ROW
     assert (tmp_path / "metrics.csv").read_text().splitlines() == [
-        "epoch,seed,loss,score,return",
-        "1,0,0.5,10.0,",
-        "1,1,0.25,20.0,",
+        "epoch,seed,loss,score,return,length",
+        "1,0,0.5,10.0,,",
+        "1,1,0.25,20.0,,",
     ]
 
 

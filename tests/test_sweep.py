@@ -170,6 +170,10 @@ def test_a_lane_study_packs_cells_into_one_program_and_cuts_each_cells_result(tm
     ):
         for k, v in r_alone["metrics"].items():
             np.testing.assert_allclose(r_lane["metrics"][k], v, rtol=2e-5, atol=1e-6)
+        for key in ("score", "return", "length"):  # the curve's rows, cut to the cell's two lanes
+            assert (key in r_lane) == (key in r_alone)
+            if key in r_alone:
+                np.testing.assert_allclose(r_lane[key], r_alone[key], rtol=1e-4)
 
 
 def test_the_sweep_records_its_command_without_machine_paths():

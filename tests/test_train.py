@@ -92,6 +92,8 @@ def test_kill_and_resume_equals_straight_run(hopper_file, tmp_path):
     rows = log_rows(tmp_path / "straight")
     assert "score" in rows[1] and "score" not in rows[0]  # eval_every=2; epoch 4 is the last-k window
     assert len(rows[1]["score"]) == 2 and np.all(np.isfinite(rows[1]["metrics"]["value_loss"]))
+    # each seed's mean episode length over its 2 episodes: whole steps / 2, within the env's time limit
+    assert len(rows[1]["length"]) == 2 and all(1 <= n <= 1000 and (2 * n).is_integer() for n in rows[1]["length"])
 
 
 def test_grouped_curve_evaluation_resumes_mid_group(hopper_file, tmp_path):

@@ -96,7 +96,7 @@ def policy_apply(algo: algos.Algorithm, keyed_mean: bool = False):
 
 
 class Evaluator:
-    """``run_eval(policy_params [K, S], keys [K, S]) -> (returns, scores)`` as numpy ``[K, S, E]``, in
+    """``run_eval(policy_params [K, S], keys [K, S]) -> (returns, scores, lengths)`` as numpy ``[K, S, E]``, in
     MJX or in gymnasium's C MuJoCo (``cfg.eval_backend``); ``close()`` ends the C evaluator's worker
     processes, which stay up between the run's evaluations."""
 
@@ -116,14 +116,14 @@ class Evaluator:
                 ls_iterations=cfg.ls_iterations,
             )
 
-    def __call__(self, pp, keys) -> tuple[np.ndarray, np.ndarray]:
+    def __call__(self, pp, keys) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if self.backend == "mjx":
             from cocoa_jax.evaluation import evaluate
 
             res = evaluate(
                 self._env, self.apply, pp, keys, self.cfg.eval_episodes, batch_ndim=2, deterministic=not self.keyed
             )
-            return np.asarray(res.returns), np.asarray(res.scores)
+            return np.asarray(res.returns), np.asarray(res.scores), np.asarray(res.lengths)
         from cocoa_jax.evaluation.cpu import IN_PROCESS_EPISODES, EnvWorkers, evaluate_cpu
 
         if self._workers is None and math.prod(keys.shape[:2]) * self.cfg.eval_episodes > IN_PROCESS_EPISODES:
@@ -139,7 +139,7 @@ class Evaluator:
             workers=self._workers,
             deterministic=not self.keyed,
         )
-        return np.asarray(out["returns"]), np.asarray(out["scores"])
+        return np.asarray(out["returns"]), np.asarray(out["scores"]), np.asarray(out["lengths"])
 
     def close(self) -> None:
         if self._workers is not None:

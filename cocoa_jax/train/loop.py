@@ -421,7 +421,7 @@ def _score_group(setup: Setup, run: RunState, clock: RunClock) -> None:
     stacked = curve.stacked_policy(
         jax.tree.map(lambda b: b[:n], group.buffer), setup.algo.policy_params(run.carry.agent)
     )
-    returns, scores = setup.run_eval(
+    returns, scores, lengths = setup.run_eval(
         stacked, curve.eval_keys(setup.keys.eval, group.epochs, n, setup.keys.global_seeds)
     )  # [n, S, E]
     clock.add("eval_s", time.perf_counter() - t0)
@@ -430,6 +430,8 @@ def _score_group(setup: Setup, run: RunState, clock: RunClock) -> None:
         if row["epoch"] in slot:
             row["score"] = scores[slot[row["epoch"]]].mean(-1).tolist()
             row["return"] = returns[slot[row["epoch"]]].mean(-1).tolist()
+            # a score alone cannot tell a hopper that stands to the time limit from one that runs and falls
+            row["length"] = lengths[slot[row["epoch"]]].mean(-1).tolist()
     group.epochs = []
 
 
@@ -481,7 +483,7 @@ def _finish(setup: Setup, run: RunState, clock: RunClock) -> dict[str, Any]:
     )
     stacked = curve.stacked_policy(actors, setup.algo.policy_params(run.carry.agent))
     window = list(range(cfg.epochs - last_k + 1, cfg.epochs + 1))
-    _, scores = setup.run_eval(stacked, curve.eval_keys(setup.keys.eval, window, n, setup.keys.global_seeds))
+    _, scores, _ = setup.run_eval(stacked, curve.eval_keys(setup.keys.eval, window, n, setup.keys.global_seeds))
     last_scores = scores[:last_k]  # [K, S, E]
     clock.add("eval_s", time.perf_counter() - t0)
     per_seed = last_scores.mean(axis=(0, 2))

@@ -235,7 +235,7 @@ def _lanes_of_row(row: dict, lo: int, hi: int) -> dict:
     """A metrics.jsonl row of a lane group cut to lanes ``lo .. hi - 1``."""
     out = dict(row)
     out["metrics"] = {k: v[lo:hi] for k, v in row.get("metrics", {}).items()}
-    for key in ("score", "return"):
+    for key in ("score", "return", "length"):
         if key in row:
             out[key] = row[key][lo:hi]
     return out
