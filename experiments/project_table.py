@@ -9,8 +9,11 @@ variant; model rollouts added from the row's ``rollout_s_per_1000_updates``) and
 are packed as ``sweep.lane_groups`` packs them (same algorithm, variant, env and static settings: MOPO's
 tasks of different h_r, or CQL+COCOA's medium-expert horizon, go apart). A group of k cells takes
 the lesser of ``updates / r``, with r the per-lane rate measured for the fewest cells ≥ k, and k one-cell
-runs in a row: both bound its time from above. IQL has no random-task entries in the paper (9 cells);
-evaluation and model fitting are not counted.
+runs in a row: both bound its time from above. IQL has no random-task entries in the paper (9 cells).
+These hours are training only. ``--measured=DIR`` (e.g. ``benchmarks/table1``) adds, per algorithm and
+variant, the factor that complete GPU runs of DIR took over their training time (wall-clock / train_s,
+one value per run or lane group: evaluation, compiling, model fitting and checkpoints), and the hours
+with it where it was measured.
 """
 
 from __future__ import annotations
@@ -55,6 +58,21 @@ def lane_rates(paths: list[str], seeds: int) -> dict[tuple[str, str, int], tuple
     return out
 
 
+def measured_overhead(results_dir: str) -> dict[tuple[str, str], tuple[float, int]]:
+    """(algo, variant) -> (mean wall-clock / training time, runs) over the complete GPU runs of the cells
+    under ``results_dir`` (each ``*/summary.json``); the cells of one lane group count once."""
+    ratios: dict[tuple[str, str], dict[str, float]] = {}
+    for path in sorted(Path(results_dir).glob("*/summary.json")):
+        s = json.loads(path.read_text())
+        train_s = s.get("timings", {}).get("train_s") or 0.0
+        if not s.get("complete") or s.get("card") in (None, "CPU") or train_s <= 0:
+            continue  # a CPU run's evaluation share says nothing of a GPU run's
+        variant = s.get("variant") or ("cocoa" if s.get("cocoa") else "alone")
+        run = (s.get("lane_group") or {}).get("run") or str(path.parent.resolve())
+        ratios.setdefault((s["algo"], variant), {})[run] = s["wall_s"] / train_s
+    return {k: (sum(v.values()) / len(v), len(v)) for k, v in ratios.items()}
+
+
 def group_hours(algo, variant, k, updates, one, lanes) -> tuple[float, str]:
     """Hours of a group of ``k`` cells (see the module docstring) and where its rate came from."""
     rate, src = one
@@ -68,11 +86,14 @@ def group_hours(algo, variant, k, updates, one, lanes) -> tuple[float, str]:
     return in_a_row
 
 
-def project(bench: list[str], lanes_paths: list[str], seeds: int, algo_names: list[str]) -> list[dict]:
+def project(
+    bench: list[str], lanes_paths: list[str], seeds: int, algo_names: list[str], measured: str = ""
+) -> list[dict]:
     from cocoa_jax import algos
     from cocoa_jax.train import sweep
 
     rates, lanes = bench_rates(bench, seeds), lane_rates(lanes_paths, seeds)
+    overhead = measured_overhead(measured) if measured else {}
     table = []
     for algo in algo_names:
         for variant in ("alone", "cocoa"):
@@ -85,18 +106,20 @@ def project(bench: list[str], lanes_paths: list[str], seeds: int, algo_names: li
                 table.append({"algo": algo, "variant": variant, "cells": len(todo), "hours": None})
                 continue
             parts = [group_hours(algo, variant, len(g), updates, one, lanes) for g in groups]
-            table.append(
-                {
-                    "algo": algo,
-                    "variant": variant,
-                    "cells": len(todo),
-                    "groups": [len(g) for g in groups],
-                    "updates_per_cell": updates,
-                    "one_cell_rate": round(one[0], 1),
-                    "sources": sorted({src for _, src in parts}),
-                    "hours": sum(h for h, _ in parts),
-                }
-            )
+            row = {
+                "algo": algo,
+                "variant": variant,
+                "cells": len(todo),
+                "groups": [len(g) for g in groups],
+                "updates_per_cell": updates,
+                "one_cell_rate": round(one[0], 1),
+                "sources": sorted({src for _, src in parts}),
+                "hours": sum(h for h, _ in parts),
+            }
+            if (algo, variant) in overhead:
+                factor, runs = overhead[(algo, variant)]
+                row.update(overhead=round(factor, 3), overhead_runs=runs, hours_with_overhead=row["hours"] * factor)
+            table.append(row)
     return table
 
 
@@ -106,19 +129,30 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lanes", default="", help="experiments.bench_lanes JSON files, comma-separated")
     p.add_argument("--seeds", type=int, default=4, help="seeds per cell")
     p.add_argument("--algos", default="bc,cql,iql,mopo,mobile", help="algorithms of the table")
+    p.add_argument(
+        "--measured",
+        default="",
+        help="a directory of cells (results/ or benchmarks/table1): their "
+        "GPU runs' wall-clock over training time, per algorithm and variant",
+    )
     p.add_argument("--target_hours", type=float, default=30.0, help="the target, for the last line")
     p.add_argument("--out", default="", help="write the projection as JSON here")
     a = p.parse_args(argv)
     split = lambda v: [x for x in v.split(",") if x]  # noqa: E731
-    table = project(split(a.bench), split(a.lanes), a.seeds, split(a.algos))
-    print("| algorithm | variant | cells | lane groups | updates per cell | updates/s per seed, one cell | hours |")
-    print("|---|---|---|---|---|---|---|")
+    table = project(split(a.bench), split(a.lanes), a.seeds, split(a.algos), a.measured)
+    print(
+        "| algorithm | variant | cells | lane groups | updates per cell | updates/s per seed, one cell | hours "
+        "| wall-clock / training (runs) | hours, wall-clock |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in table:
         hours = "not measured" if r["hours"] is None else f"{r['hours']:.1f}"
         groups = " + ".join(map(str, r.get("groups", []))) or "-"
+        factor = f"{r['overhead']:.2f} ({r['overhead_runs']})" if "overhead" in r else "-"
+        wall = f"{r['hours_with_overhead']:.1f}" if "overhead" in r else "-"
         print(
             f"| {r['algo']} | {r['variant']} | {r['cells']} | {groups} | {r.get('updates_per_cell', '-')} | "
-            f"{r.get('one_cell_rate', '-')} | {hours} |"
+            f"{r.get('one_cell_rate', '-')} | {hours} | {factor} | {wall} |"
         )
     for r in table:
         if r.get("sources"):
@@ -127,12 +161,20 @@ def main(argv: list[str] | None = None) -> int:
     missing = [f"{r['algo']}-{r['variant']}" for r in table if r["hours"] is None]
     total = sum(known)
     print(f"\ntotal: {total:.1f} GPU-hours (target ≤ {a.target_hours:g}; the authors' code ≈ {AUTHORS_HOURS:,})")
+    measured = [r for r in table if "overhead" in r]
+    if measured:
+        with_wall = total + sum(r["hours_with_overhead"] - r["hours"] for r in measured)
+        names = ", ".join(f"{r['algo']}-{r['variant']}" for r in measured)
+        print(f"with the measured wall-clock of {names} (training only elsewhere): {with_wall:.1f} GPU-hours")
     if missing:
         print(f"not counted (no {a.seeds}-seed row): {', '.join(missing)}")
     if a.out:
         from cocoa_jax.run_io import atomic_write_json
 
-        atomic_write_json(a.out, {"seeds": a.seeds, "rows": table, "total_hours": total, "missing": missing})
+        record = {"seeds": a.seeds, "rows": table, "total_hours": total, "missing": missing}
+        if measured:
+            record["total_hours_with_measured_overhead"] = with_wall
+        atomic_write_json(a.out, record)
     return 0
 
 

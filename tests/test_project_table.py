@@ -57,5 +57,34 @@ def test_the_command_prints_the_table_and_writes_its_json(tmp_path, capsys):
     )
     assert project_table.main([f"--bench={bench}", "--algos=iql", f"--out={tmp_path / 'p.json'}"]) == 0
     out = capsys.readouterr().out
-    assert "| iql | alone | 9 | 3 + 3 + 3 | 1000000 | 1000.0 | 2.5 |" in out and "not counted" in out
+    assert "| iql | alone | 9 | 3 + 3 + 3 | 1000000 | 1000.0 | 2.5 | - | - |" in out and "not counted" in out
     assert json.loads((tmp_path / "p.json").read_text())["total_hours"] == pytest.approx(9e6 / 1e3 / 3600)
+
+
+def _cell(root, name, card, wall_s, train_s, run=None, complete=True, algo="iql", cocoa=False):
+    d = root / name
+    d.mkdir(parents=True)
+    s = {"complete": complete, "algo": algo, "cocoa": cocoa, "card": card, "wall_s": wall_s,
+         "timings": {"train_s": train_s}}  # fmt: skip
+    if run:
+        s["lane_group"] = {"run": run}
+    (d / "summary.json").write_text(json.dumps(s))
+
+
+def test_measured_runs_price_evaluation_and_the_rest_of_the_wall_clock(tmp_path, capsys):
+    cells = tmp_path / "cells"
+    _cell(cells, "a", "NVIDIA H200", 600.0, 300.0, run="group1")  # two cells of one lane group: one run, 2.0
+    _cell(cells, "b", "NVIDIA H200", 600.0, 300.0, run="group1")
+    _cell(cells, "c", "NVIDIA H100", 300.0, 100.0)  # a run alone: 3.0
+    _cell(cells, "d", "CPU", 1000.0, 100.0)  # CPU: its evaluation share is not a GPU's
+    _cell(cells, "e", "NVIDIA H100", 900.0, 100.0, complete=False)  # incomplete: its timings are partial
+    _cell(cells, "f", "NVIDIA H100", 500.0, 100.0, cocoa=True)  # another variant
+    assert project_table.measured_overhead(str(cells)) == {("iql", "alone"): (2.5, 2), ("iql", "cocoa"): (5.0, 1)}
+    bench = _write(tmp_path / "b.json", [{"algo": "iql", "variant": "alone", "seeds": 4,
+                                          "updates_per_s_per_seed": 1e3}])  # fmt: skip
+    (iql, _) = project_table.project([bench], [], 4, ["iql"], measured=str(cells))
+    assert iql["hours"] == pytest.approx(2.5) and iql["hours_with_overhead"] == pytest.approx(2.5 * 2.5)
+    assert project_table.main([f"--bench={bench}", "--algos=iql", f"--measured={cells}"]) == 0
+    out = capsys.readouterr().out
+    assert "| iql | alone | 9 | 3 + 3 + 3 | 1000000 | 1000.0 | 2.5 | 2.50 (2) | 6.2 |" in out
+    assert "with the measured wall-clock of iql-alone (training only elsewhere): 6.2 GPU-hours" in out
