@@ -58,6 +58,11 @@ def lane_rates(paths: list[str], seeds: int) -> dict[tuple[str, str, int], tuple
     return out
 
 
+def _provenance(run_dir: Path) -> dict:
+    path = run_dir / "provenance.json"
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
 def measured_overhead(results_dir: str) -> dict[tuple[str, str], tuple[float, int]]:
     """(algo, variant) -> (mean wall-clock / training time, runs) over the complete GPU runs of the cells
     under ``results_dir`` (each ``*/summary.json``); the cells of one lane group count once."""
@@ -65,7 +70,8 @@ def measured_overhead(results_dir: str) -> dict[tuple[str, str], tuple[float, in
     for path in sorted(Path(results_dir).glob("*/summary.json")):
         s = json.loads(path.read_text())
         train_s = s.get("timings", {}).get("train_s") or 0.0
-        if not s.get("complete") or s.get("card") in (None, "CPU") or train_s <= 0:
+        card = s.get("card") or _provenance(path.parent).get("card")  # a single run's card: its provenance.json
+        if not s.get("complete") or card in (None, "CPU") or train_s <= 0:
             continue  # a CPU run's evaluation share says nothing of a GPU run's
         variant = s.get("variant") or ("cocoa" if s.get("cocoa") else "alone")
         run = (s.get("lane_group") or {}).get("run") or str(path.parent.resolve())

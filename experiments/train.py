@@ -57,6 +57,13 @@ flags.DEFINE_integer(
 flags.DEFINE_integer("last_k", 10, "The score is the mean over the last k epochs' evaluations.")
 flags.DEFINE_integer("checkpoint_every", 10, "Checkpoint interval in epochs.")
 flags.DEFINE_enum("eval_backend", "auto", ["auto", "mjx", "cpu"], "Evaluation simulator.")
+flags.DEFINE_enum(
+    "async_eval",
+    "auto",
+    ["auto", "true", "false"],
+    "C MuJoCo evaluation: score each learning-curve group in a background thread while the next epochs train "
+    "(the policy on the host's CPU); the scores do not depend on it. auto: when training on an accelerator.",
+)
 flags.DEFINE_integer("solver_iterations", None, "MJX solver iterations for evaluation (default: the XML's).")
 flags.DEFINE_integer("ls_iterations", None, "MJX line-search iterations for evaluation.")
 flags.DEFINE_bool("precompute_anchors", True, "+COCOA: compute anchors of all dataset states once.")
@@ -228,6 +235,7 @@ def run_fields() -> dict:
         last_k=FLAGS.last_k,
         checkpoint_every=FLAGS.checkpoint_every,
         eval_backend=FLAGS.eval_backend,
+        async_eval={"auto": None, "true": True, "false": False}[FLAGS.async_eval],
         solver_iterations=FLAGS.solver_iterations,
         ls_iterations=FLAGS.ls_iterations,
         precompute_anchors=FLAGS.precompute_anchors,
@@ -307,9 +315,9 @@ def format_summary(summary: dict) -> str:
     lines.append(
         f"  time{f' over {calls} calls' if calls > 1 else ''}: compile {t['compile_s']:.0f} s, "
         f"train {t['train_s']:.0f} s{f' ({speed:.0f} updates/s per seed)' if speed else ''}, "
-        f"eval {t['eval_s']:.0f} s, anchors {t['anchors_s']:.0f} s, "
+        f"eval {t['eval_s']:.0f} s (waited for {t['eval_wait_s']:.0f} s), anchors {t['anchors_s']:.0f} s, "
         f"frozen models {t['cocoa_fit_s']:.0f} s; wall-clock {summary['wall_s']:.0f} s, "
-        f"{100 * summary['eval_share']:.0f} % of it evaluating"
+        f"{100 * summary['eval_share']:.0f} % of it waiting for evaluation"
     )
     return "\n".join(lines)
 

@@ -20,7 +20,15 @@ warnings.filterwarnings("ignore", message=".*out of date.*")
 
 T = 100  # steps per trajectory (float32 stays within tolerance over this horizon, device README)
 LANES = 8  # C trajectories per (env, version); first half teacher-forced, second half free-running
-CASES = [(n, v) for n in envs.ENV_NAMES for v in envs.VERSIONS]
+# Each env's first case compiles its MJX stepper (20-40 s on a CI core): hopper's run in the fast suite,
+# walker2d's and halfcheetah's in the slow one (make test-all).
+_SLOW_ENVS = ("walker2d", "halfcheetah")
+CASES = [
+    pytest.param(n, v, marks=[pytest.mark.slow] if n in _SLOW_ENVS else [])
+    for n in envs.ENV_NAMES
+    for v in envs.VERSIONS
+]
+ENV_CASES = [pytest.param(n, marks=[pytest.mark.slow] if n in _SLOW_ENVS else []) for n in envs.ENV_NAMES]
 # A start angle near the health limit, so some episodes terminate inside T steps.
 TILT = {"hopper": 0.17, "walker2d": 0.9, "halfcheetah": 0.0}
 FREE_H = {"hopper": T, "walker2d": 50, "halfcheetah": 10}  # free-running parity horizon
@@ -156,7 +164,7 @@ def test_healthy_bonus_on_terminal_step(cases, name, version):
     np.testing.assert_allclose(r["m_rew"][: LANES // 2][term], r["c_rew"][: LANES // 2][term], atol=1e-3)
 
 
-@pytest.mark.parametrize("name", envs.ENV_NAMES)
+@pytest.mark.parametrize("name", ENV_CASES)
 def test_termination_fn_agrees_with_env(cases, name):
     fn = envs.termination_fn(name)
     for version in envs.VERSIONS:

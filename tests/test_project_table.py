@@ -79,7 +79,14 @@ def test_measured_runs_price_evaluation_and_the_rest_of_the_wall_clock(tmp_path,
     _cell(cells, "d", "CPU", 1000.0, 100.0)  # CPU: its evaluation share is not a GPU's
     _cell(cells, "e", "NVIDIA H100", 900.0, 100.0, complete=False)  # incomplete: its timings are partial
     _cell(cells, "f", "NVIDIA H100", 500.0, 100.0, cocoa=True)  # another variant
-    assert project_table.measured_overhead(str(cells)) == {("iql", "alone"): (2.5, 2), ("iql", "cocoa"): (5.0, 1)}
+    _cell(cells, "g", None, 400.0, 100.0, algo="cql")  # a single run's card is in its provenance.json
+    (cells / "g" / "provenance.json").write_text(json.dumps({"card": "H200"}))
+    _cell(cells, "h", None, 400.0, 100.0, algo="bc")  # no card anywhere: not counted
+    assert project_table.measured_overhead(str(cells)) == {
+        ("iql", "alone"): (2.5, 2),
+        ("iql", "cocoa"): (5.0, 1),
+        ("cql", "alone"): (4.0, 1),
+    }
     bench = _write(tmp_path / "b.json", [{"algo": "iql", "variant": "alone", "seeds": 4,
                                           "updates_per_s_per_seed": 1e3}])  # fmt: skip
     (iql, _) = project_table.project([bench], [], 4, ["iql"], measured=str(cells))

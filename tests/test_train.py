@@ -5,6 +5,8 @@ import json
 import pathlib
 import subprocess
 import sys
+import threading
+import time
 
 import jax
 import jax.numpy as jnp
@@ -80,8 +82,9 @@ def test_kill_and_resume_equals_straight_run(hopper_file, tmp_path):
     total, this_call = resumed["timings"], resumed["timings_this_call"]
     assert total["compile_s"] > this_call["compile_s"] > 0 and this_call["train_s"] == 0 < total["train_s"]
     # The last checkpoint precedes only the final last-k evaluation.
-    assert {k: v for k, v in total.items() if k != "eval_s"} == {
-        k: v for k, v in meta["cost"]["timings"].items() if k != "eval_s"
+    evals = ("eval_s", "eval_wait_s")
+    assert {k: v for k, v in total.items() if k not in evals} == {
+        k: v for k, v in meta["cost"]["timings"].items() if k not in evals
     }
     assert resumed["updates_per_s_per_seed"] == pytest.approx(cfg.steps_per_epoch * 2 / total["train_s"])
     jax.tree.map(np.testing.assert_array_equal, a, b)
@@ -129,6 +132,66 @@ def test_grouped_curve_evaluation_resumes_mid_group(hopper_file, tmp_path):
     b, _ = final_states(ungrouped, tmp_path / "ungrouped")
     jax.tree.map(np.testing.assert_array_equal, a, b)
     assert [r["metrics"] for r in log_rows(tmp_path / "ungrouped")] == [r["metrics"] for r in rows]
+
+
+class _Killed(Exception):
+    pass
+
+
+def test_background_evaluation_equals_waiting_for_it_and_resumes_a_group_in_flight(hopper_file, tmp_path, monkeypatch):
+    # eval epochs 2, 4, 6 (8 is the last-k window); groups of 2: {2, 4} submitted at 4, {6} at 6.
+    cfg = _cfg(hopper_file, epochs=8, eval_group=2, checkpoint_every=1, async_eval=True)  # auto: off on a CPU
+    waited = train(dataclasses.replace(cfg, async_eval=False), tmp_path / "waited", progress=False)
+    rows = log_rows(tmp_path / "waited")
+    assert waited["timings"]["eval_wait_s"] == pytest.approx(waited["timings"]["eval_s"], rel=0.05, abs=0.05)
+
+    from cocoa_jax.train import curve, loop
+
+    call, one_epoch = curve.Evaluator.__call__, loop._one_epoch
+
+    def slow_eval(self, pp, keys):  # a curve group's evaluation as long as 1.5 epochs
+        if threading.current_thread() is not threading.main_thread():
+            time.sleep(0.6)
+        return call(self, pp, keys)
+
+    def slow_epoch(*args):
+        time.sleep(0.4)
+        return one_epoch(*args)
+
+    monkeypatch.setattr(curve.Evaluator, "__call__", slow_eval)
+    monkeypatch.setattr(loop, "_one_epoch", slow_epoch)
+    background = train(cfg, tmp_path / "background", progress=False)
+    monkeypatch.setattr(loop, "_one_epoch", one_epoch)
+    assert log_rows(tmp_path / "background") == rows  # every score, length and metric, in order
+    assert background["last_k_score_per_seed"] == waited["last_k_score_per_seed"]
+    # both curve groups ({2, 4}, {6}) were evaluated while the next two epochs trained
+    t = background["timings"]
+    assert t["eval_s"] >= 1.2 and t["eval_wait_s"] < 0.5 * t["eval_s"]
+
+    # Killed after the checkpoint of an epoch while the group {2, 4} is under evaluation: it is saved as
+    # pending, and the resumed run evaluates it again with the same keys.
+    save = CheckpointStore.save
+    seen = []
+
+    def save_then_kill(self, step, tree, meta):
+        save(self, step, tree, meta)
+        seen.append((step, meta["pending_evals"], meta["inflight_evals"]))
+        if meta["inflight_evals"]:
+            raise _Killed
+
+    monkeypatch.setattr(CheckpointStore, "save", save_then_kill)
+    with pytest.raises(_Killed):
+        train(cfg, tmp_path / "killed", progress=False)
+    step, pending, k = seen[-1]
+    assert step >= 4 and pending[:k] == [2, 4]
+    assert [r["epoch"] for r in log_rows(tmp_path / "killed")] == [1]  # rows 2.. wait for the group's scores
+    monkeypatch.setattr(CheckpointStore, "save", save)
+    resumed = train(cfg, tmp_path / "killed", progress=False)
+    assert log_rows(tmp_path / "killed") == rows
+    assert resumed["last_k_score_per_seed"] == waited["last_k_score_per_seed"]
+    a, _ = final_states(cfg, tmp_path / "waited")
+    b, _ = final_states(cfg, tmp_path / "killed")
+    jax.tree.map(np.testing.assert_array_equal, a, b)
 
 
 def test_automatic_eval_group():

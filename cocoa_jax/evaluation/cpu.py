@@ -14,7 +14,6 @@ import multiprocessing as mp
 import os
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from cocoa_jax.data.tasks import normalized_score
@@ -198,7 +197,8 @@ def _run_episodes(name: str, pipes, chunks, act, ne: tuple[int, int], max_steps:
     obs = np.concatenate([p.recv() for p in pipes])
     ret, length, alive = np.zeros(total), np.zeros(total, np.int32), np.ones(total, bool)
     for t in range(max_steps):
-        a = np.asarray(act(jnp.asarray(obs.reshape(n, e, -1), jnp.float32), t)).reshape(total, -1)
+        # numpy in: jit places it beside the policy's parameters (the host's CPU under asynchronous evaluation)
+        a = np.asarray(act(obs.reshape(n, e, -1).astype(np.float32), t)).reshape(total, -1)
         if not np.all(np.isfinite(a[alive])):
             raise ValueError(f"evaluate_cpu({name}): policy produced non-finite actions")
         for p, c in zip(pipes, chunks):

@@ -15,7 +15,7 @@ EVAL_BACKENDS = ("auto", "mjx", "cpu")
 ANCHOR_MODES = ("rollout", "heuristic")
 # Fields added after runs were started: config.json records them only when they differ from their default,
 # so that those runs resume (their config.json lacks them).
-_LATER_FIELDS = {"cells": (), "anchor_mode": "rollout", "fused_head_impl": "jnp"}
+_LATER_FIELDS = {"cells": (), "anchor_mode": "rollout", "fused_head_impl": "jnp", "async_eval": None}
 MODEL_BUFFER_FORMATS = ("rows", "replay")
 MIN_EVAL_GROUP = 10  # the floor of the automatic eval_group
 EVAL_BATCH = 1024  # episodes per evaluation call the automatic eval_group aims for
@@ -64,6 +64,10 @@ class TrainConfig:
     # Evaluation backend: "mjx" (batched on the accelerator), "cpu" (gymnasium's C MuJoCo in worker
     # processes; much faster than MJX on a CPU-only machine), "auto" (mjx unless the backend is the CPU).
     eval_backend: str = "auto"
+    # C MuJoCo: evaluate a learning-curve group in a background thread while the next epochs train (the policy
+    # on the host's CPU device); the scores are the same either way (on a CPU-only machine bitwise). None:
+    # when training runs on an accelerator (on a CPU-only machine both would share the cores).
+    async_eval: bool | None = None
     solver_iterations: int | None = None  # MJX evaluation solver override (None: the XML's own)
     ls_iterations: int | None = None
     dataset: str | None = None  # an HDF5 file to use instead of resolving the task name

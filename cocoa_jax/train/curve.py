@@ -4,17 +4,24 @@ MJX evaluation is latency-bound (up to ~1,000 episodes cost about what 40 do), s
 evaluated together: the learning curve's (every ``eval_every`` epochs) ``eval_group`` at a time, and
 the paper's metric, the last ``last_k`` epochs' actors, in one call at the end. A snapshot's episodes
 depend only on (run seed, epoch, global seed index), never on its group or the seeds beside it.
+
+In C MuJoCo (``eval_backend="cpu"``) a curve group is evaluated in a background thread while the
+epochs go on (``async_eval``): the envs step in worker processes and the policy on the host's CPU
+device, so neither waits behind the accelerator's queue of training work.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import json
 import math
 import os
 import pathlib
+import time
 from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -44,6 +51,17 @@ class CurveGroup:
 
     def full_at(self, epoch: int) -> bool:
         return bool(self.epochs) and (len(self.epochs) == self.size or epoch == self.last_epoch)
+
+
+@dataclasses.dataclass
+class InFlight:
+    """A curve group under evaluation: its epochs, its actors ``[n, S]`` (a checkpoint taken meanwhile
+    saves them as still pending, and a resumed run evaluates them again) and the evaluation's future,
+    whose result is ``(returns, scores, lengths, seconds)``."""
+
+    epochs: list[int]
+    actors: Any
+    future: concurrent.futures.Future
 
 
 def eval_keys(k_eval: jax.Array, epochs: list[int], n: int, global_seeds: jax.Array) -> jax.Array:
@@ -95,17 +113,30 @@ def policy_apply(algo: algos.Algorithm, keyed_mean: bool = False):
     return apply
 
 
+def _host():
+    """The host's CPU device (None where jax was started without its CPU backend, e.g. JAX_PLATFORMS=cuda)."""
+    try:
+        return jax.devices("cpu")[0]
+    except RuntimeError:
+        return None
+
+
 class Evaluator:
     """``run_eval(policy_params [K, S], keys [K, S]) -> (returns, scores, lengths)`` as numpy ``[K, S, E]``, in
-    MJX or in gymnasium's C MuJoCo (``cfg.eval_backend``); ``close()`` ends the C evaluator's worker
-    processes, which stay up between the run's evaluations."""
+    MJX or in gymnasium's C MuJoCo (``cfg.eval_backend``); ``submit`` the same as a future, in a background
+    thread when ``asynchronous``; ``close()`` waits for it and ends the C evaluator's worker processes,
+    which stay up between the run's evaluations."""
 
     def __init__(self, cfg: TrainConfig, task: data_lib.Task, algo: algos.Algorithm):
         # Heuristic anchors need a key at every step: the evaluator hands one out (the action stays the mean).
         self.keyed = cfg.heuristic_anchors
         self.cfg, self.task, self.apply = cfg, task, policy_apply(algo, self.keyed)
         self.backend = cfg.resolved_backend(jax.default_backend())
+        # MJX evaluation runs on the accelerator that trains: in the background it would only queue behind it.
+        background = cfg.async_eval if cfg.async_eval is not None else jax.default_backend() != "cpu"
+        self.asynchronous = background and self.backend == "cpu" and _host() is not None
         self._workers = None
+        self._thread: concurrent.futures.ThreadPoolExecutor | None = None
         if self.backend == "mjx":
             from cocoa_jax import envs
 
@@ -115,6 +146,24 @@ class Evaluator:
                 solver_iterations=cfg.solver_iterations,
                 ls_iterations=cfg.ls_iterations,
             )
+
+    def submit(self, pp, keys) -> concurrent.futures.Future:
+        """The evaluation of ``pp`` as a future of ``(returns, scores, lengths, seconds)``: running in the
+        background thread (one evaluation at a time) when ``asynchronous``, else done on return."""
+        if not self.asynchronous:
+            future = concurrent.futures.Future()
+            t0 = time.perf_counter()
+            future.set_result((*self(pp, keys), time.perf_counter() - t0))
+            return future
+        if self._thread is None:
+            self._thread = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="curve-eval")
+        pp, keys = jax.device_put((pp, keys), _host())
+
+        def timed():
+            t0 = time.perf_counter()
+            return (*self(pp, keys), time.perf_counter() - t0)
+
+        return self._thread.submit(timed)
 
     def __call__(self, pp, keys) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if self.backend == "mjx":
@@ -126,6 +175,8 @@ class Evaluator:
             return np.asarray(res.returns), np.asarray(res.scores), np.asarray(res.lengths)
         from cocoa_jax.evaluation.cpu import IN_PROCESS_EPISODES, EnvWorkers, evaluate_cpu
 
+        if self.asynchronous:  # the policy steps on the host, whatever the default device
+            pp, keys = jax.device_put((pp, keys), _host())
         if self._workers is None and math.prod(keys.shape[:2]) * self.cfg.eval_episodes > IN_PROCESS_EPISODES:
             self._workers = EnvWorkers(os.cpu_count() or 1)
         out = evaluate_cpu(
@@ -142,6 +193,9 @@ class Evaluator:
         return np.asarray(out["returns"]), np.asarray(out["scores"]), np.asarray(out["lengths"])
 
     def close(self) -> None:
+        if self._thread is not None:  # the workers may be serving it
+            self._thread.shutdown(wait=True, cancel_futures=True)
+            self._thread = None
         if self._workers is not None:
             self._workers.close()
             self._workers = None

@@ -106,7 +106,8 @@ class RunState:
     snapshots: Any  # [last_k, S] actors
     group: curve.CurveGroup
     history: list[dict]  # every epoch's row so far
-    held: list[dict]  # rows waiting for their curve group's scores
+    held: list[dict]  # rows not yet written: those waiting for their curve group's scores and the rows after them
+    inflight: curve.InFlight | None = None  # the curve group under evaluation in the background
     logger: RunLogger | None = None
     inexact_resumes: list[int] = dataclasses.field(default_factory=list)  # epochs (see train.model_buffer)
 
@@ -131,8 +132,8 @@ def train(
     long run into limited time slots, and for the kill/resume test.
 
     ``time_budget_s``: return, resumable, at the first epoch boundary where another epoch as slow as
-    the slowest so far (its evaluation included) would end past this many seconds of the call (data
-    loading and COCOA fitting count). The pending learning-curve group is scored first (a snapshot's
+    the slowest so far (its evaluation included, and the rest of a curve group's evaluation in flight)
+    would end past this many seconds of the call (data loading and COCOA fitting count). The pending learning-curve group is scored first (a snapshot's
     score does not depend on when or with whom it is evaluated), so the last checkpoint holds no
     curve snapshots: the smallest a run gets, to carry between machines. Its evaluation and the save
     come on top of the budget.
@@ -329,7 +330,9 @@ def _restore(setup: Setup, carry: Carry, clock: RunClock) -> RunState:
     assert cfg.eval_group is not None  # fixed by curve.resolve_eval_group
     group = curve.CurveGroup(cfg.eval_group, actor0, last_epoch=max(setup.eval_epochs, default=0))
     run = RunState(carry=carry, snapshots=snapshots, group=group, history=[], held=[])
-    restored = setup.store.restore_latest(resume.restore_template(cfg, carry, snapshots, group.buffer))
+    # a checkpoint's pending curve epochs: a group in flight (up to G) and the one filling (under G)
+    pending_like = jax.tree.map(lambda b: jax.ShapeDtypeStruct((2 * b.shape[0],) + b.shape[1:], b.dtype), group.buffer)
+    restored = setup.store.restore_latest(resume.restore_template(cfg, carry, snapshots, pending_like))
     if restored is not None:
         tree, meta = restored
         refill = lambda full, part: full.at[: part.shape[0]].set(part)
@@ -342,14 +345,20 @@ def _restore(setup: Setup, carry: Carry, clock: RunClock) -> RunState:
             run.inexact_resumes += [] if exact else [meta["epoch"]]
         run.carry = setup.placement.seeds(Carry(agent=agent, buffer=buffer, rollouts=tree.get("rollouts")))
         run.snapshots = jax.tree.map(refill, snapshots, tree["snapshots"])
-        group.buffer = jax.tree.map(refill, group.buffer, tree["curve"])
-        group.epochs = list(meta["pending_evals"])
+        pending, k = list(meta["pending_evals"]), meta.get("inflight_evals", 0)
+        group.buffer = jax.tree.map(lambda full, part: refill(full, part[k:]), group.buffer, tree["curve"])
+        group.epochs = pending[k:]
         run.history = meta["history"]
         clock.start_epoch, clock.earlier = meta["epoch"], meta["cost"]
         log.info("resumed from epoch %d", clock.start_epoch)
-    written_epoch = group.epochs[0] - 1 if group.epochs else clock.start_epoch
+    else:
+        pending, k, tree = [], 0, None
+    written_epoch = pending[0] - 1 if pending else clock.start_epoch
     run.held = [row for row in run.history if row["epoch"] > written_epoch]
     run.logger = RunLogger(setup.workdir, cfg.num_lanes, resume_epoch=written_epoch)
+    if k:  # the group that was under evaluation when the checkpoint was taken
+        assert tree is not None
+        _submit(setup, run, clock, pending[:k], jax.tree.map(lambda x: x[:k], tree["curve"]))
     return run
 
 
@@ -365,13 +374,16 @@ def _epochs(setup: Setup, run: RunState, clock: RunClock, end_epoch: int, progre
                 _show(bar, metrics, run.history)
             if epoch > clock.start_epoch + 1:
                 clock.slowest_epoch_s = max(clock.slowest_epoch_s, time.perf_counter() - t0)
-            stopping = epoch < end_epoch and clock.past_budget(clock.slowest_epoch_s)
+            # the evaluation still in flight, if any, ends before a stop as well
+            stopping = epoch < end_epoch and clock.past_budget(clock.slowest_epoch_s + _inflight_left(run, clock))
             if stopping:
                 log.info("time budget of %.0f s: stopping after epoch %d", clock.budget_s, epoch)
                 end_epoch = epoch
                 if run.group.epochs:
                     _score_group(setup, run, clock)
-                    _write_held(run)
+            if epoch == end_epoch:  # this call's results reach the logs, not only the checkpoint
+                _collect(setup, run, clock, wait=True)
+                _write_ready(run)
             if epoch % cfg.checkpoint_every == 0 or epoch == end_epoch:
                 _save(setup, run, clock, epoch)
             if stopping:
@@ -402,58 +414,97 @@ def _one_epoch(setup: Setup, run: RunState, clock: RunClock, epoch: int) -> dict
     row = {"epoch": epoch, "metrics": {k: np.asarray(v).tolist() for k, v in metrics.items()}}
     run.history.append(row)
     run.held.append(row)
+    _collect(setup, run, clock, wait=False)
     if epoch in setup.eval_epochs:
         run.group.add(epoch, actor)
     if run.group.full_at(epoch):
         _score_group(setup, run, clock)
-    if not run.group.epochs:  # nothing waits for scores
-        _write_held(run)
+    _write_ready(run)
     return metrics
 
 
 def _score_group(setup: Setup, run: RunState, clock: RunClock) -> None:
-    """Evaluate the pending curve group in one call and fill in its rows' scores (they are all held)."""
-    t0 = time.perf_counter()
+    """Evaluate the pending curve group (in the background if the evaluator is asynchronous)."""
     group = run.group
-    # MJX: the whole buffer (one compiled shape; spare slots are free at this batch). CPU: cost grows
+    actors = jax.tree.map(lambda b: b[: len(group.epochs)], group.buffer)
+    epochs, group.epochs = group.epochs, []
+    _submit(setup, run, clock, epochs, actors)
+
+
+def _submit(setup: Setup, run: RunState, clock: RunClock, epochs: list[int], actors) -> None:
+    """Start the evaluation of the curve snapshots ``actors`` [n, S] of ``epochs``, after the one in flight
+    (one at a time); a synchronous evaluator's is done, its rows scored, on return."""
+    _collect(setup, run, clock, wait=True)
+    # MJX: the group's whole size (one compiled shape; spare slots are free at this batch). CPU: cost grows
     # with episodes, so only the pending slots.
-    n = group.size if setup.run_eval.backend == "mjx" else len(group.epochs)
-    stacked = curve.stacked_policy(
-        jax.tree.map(lambda b: b[:n], group.buffer), setup.algo.policy_params(run.carry.agent)
-    )
-    returns, scores, lengths = setup.run_eval(
-        stacked, curve.eval_keys(setup.keys.eval, group.epochs, n, setup.keys.global_seeds)
-    )  # [n, S, E]
-    clock.add("eval_s", time.perf_counter() - t0)
-    slot = {e: j for j, e in enumerate(group.epochs)}
+    n = run.group.size if setup.run_eval.backend == "mjx" else len(epochs)
+    padded = jax.tree.map(lambda x: jnp.concatenate([x, jnp.zeros((n - x.shape[0],) + x.shape[1:], x.dtype)]), actors)
+    stacked = curve.stacked_policy(padded, setup.algo.policy_params(run.carry.agent))
+    keys = curve.eval_keys(setup.keys.eval, epochs, n, setup.keys.global_seeds)
+    t0 = time.perf_counter()
+    run.inflight = curve.InFlight(epochs, actors, setup.run_eval.submit(stacked, keys))
+    clock.add("eval_wait_s", time.perf_counter() - t0)
+    if not setup.run_eval.asynchronous:
+        _collect(setup, run, clock, wait=True)
+
+
+def _collect(setup: Setup, run: RunState, clock: RunClock, wait: bool) -> None:
+    """Fill in the scores of the group in flight, once its evaluation is done (``wait``: waiting for it)."""
+    f = run.inflight
+    if f is None or not (wait or f.future.done()):
+        return
+    t0 = time.perf_counter()
+    returns, scores, lengths, seconds = f.future.result()  # [n, S, E]; re-raises the evaluation's error
+    clock.add("eval_wait_s", time.perf_counter() - t0)
+    clock.add("eval_s", seconds)
+    clock.longest_eval_s = max(clock.longest_eval_s, seconds)
+    slot = {e: j for j, e in enumerate(f.epochs)}
     for row in run.held:
         if row["epoch"] in slot:
             row["score"] = scores[slot[row["epoch"]]].mean(-1).tolist()
             row["return"] = returns[slot[row["epoch"]]].mean(-1).tolist()
             # a score alone cannot tell a hopper that stands to the time limit from one that runs and falls
             row["length"] = lengths[slot[row["epoch"]]].mean(-1).tolist()
-    group.epochs = []
+    run.inflight = None
 
 
-def _write_held(run: RunState) -> None:
-    """The held rows go to the logs, in order (call when nothing waits for scores)."""
+def _inflight_left(run: RunState, clock: RunClock) -> float:
+    """At most how long the evaluation in flight may still take: the longest of this call's so far."""
+    return 0.0 if run.inflight is None else clock.longest_eval_s
+
+
+def _write_ready(run: RunState) -> None:
+    """The held rows go to the logs, in order, up to the first that waits for its curve group's scores."""
     assert run.logger is not None  # set by _restore
-    for r in run.held:
-        run.logger.write(r)
-    run.held.clear()
+    waiting = set(run.group.epochs) | set(run.inflight.epochs if run.inflight is not None else ())
+    while run.held and run.held[0]["epoch"] not in waiting:
+        run.logger.write(run.held.pop(0))
 
 
 def _save(setup: Setup, run: RunState, clock: RunClock, epoch: int) -> None:
+    """A step checkpoint; the curve snapshots still to be scored (a group in flight first) go in as pending."""
     buffer = model_buffer.save_format(run.carry.rollouts, run.carry.buffer)
+    filling = jax.tree.map(lambda b: b[: len(run.group.epochs)], run.group.buffer)
+    inflight = run.inflight
+    pending = (
+        filling if inflight is None else jax.tree.map(lambda a, b: jnp.concatenate([a, b]), inflight.actors, filling)
+    )
+    in_flight_epochs = [] if inflight is None else inflight.epochs
     tree = resume.checkpoint_tree(
         run.carry,
         run.snapshots,
-        run.group.buffer,
+        pending,
         resume.filled_snapshots(setup.cfg, epoch),
-        len(run.group.epochs),
+        len(in_flight_epochs) + len(run.group.epochs),
         rows=buffer.get("format", "rows") == "rows",
     )
-    meta = {"epoch": epoch, "history": run.history, "pending_evals": run.group.epochs, "cost": clock.run_cost(epoch)}
+    meta = {
+        "epoch": epoch,
+        "history": run.history,
+        "pending_evals": in_flight_epochs + run.group.epochs,
+        "inflight_evals": len(in_flight_epochs),
+        "cost": clock.run_cost(epoch),
+    }
     if buffer:
         meta |= {"model_buffer": buffer, "inexact_resumes": run.inexact_resumes}
     setup.store.save(epoch, tree, meta)
@@ -472,6 +523,8 @@ def _finish(setup: Setup, run: RunState, clock: RunClock) -> dict[str, Any]:
     """The paper's metric (the last k epochs' policies, evaluated together in one call), CORL's "best",
     summary.json and the plot."""
     cfg, last_k = setup.cfg, setup.last_k
+    _collect(setup, run, clock, wait=True)  # a resumed run's last curve group may be in flight
+    _write_ready(run)
     t0 = time.perf_counter()
     # MJX: in the curve groups' compiled shape when the window fits (spare slots are free at this batch,
     # and a second shape would compile the evaluator again); a snapshot's score does not depend on it.
@@ -486,6 +539,7 @@ def _finish(setup: Setup, run: RunState, clock: RunClock) -> dict[str, Any]:
     _, scores, _ = setup.run_eval(stacked, curve.eval_keys(setup.keys.eval, window, n, setup.keys.global_seeds))
     last_scores = scores[:last_k]  # [K, S, E]
     clock.add("eval_s", time.perf_counter() - t0)
+    clock.add("eval_wait_s", time.perf_counter() - t0)
     per_seed = last_scores.mean(axis=(0, 2))
     # CORL's "best": each seed's maximum over every evaluation (curve and last k), then the seed mean.
     every_eval = [h["score"] for h in run.history if h.get("score") is not None] + list(last_scores.mean(axis=2))

@@ -12,11 +12,18 @@ import numpy as np
 # The seconds a run reports, each summed over the calls that made it (a run resumed several times). A call
 # counts once it saves a step checkpoint: one that stops between COCOA ensembles does not (config.json's
 # "cocoa" record has each ensemble's own seconds).
-TIMING_KEYS = ("compile_s", "train_s", "eval_s", "cocoa_fit_s", "anchors_s")
+# eval_s: the evaluations' own seconds; eval_wait_s: the part of them the run waited for (all of them unless
+# they ran in the background, beside training).
+TIMING_KEYS = ("compile_s", "train_s", "eval_s", "eval_wait_s", "cocoa_fit_s", "anchors_s")
 
 
 def _zero_cost() -> dict:
     return {"timings": dict.fromkeys(TIMING_KEYS, 0.0), "train_epochs": 0, "calls": 0, "wall_s": 0.0}
+
+
+def _earlier(timings: dict, key: str) -> float:
+    """An earlier call's seconds of ``key``; runs saved before eval_wait_s existed waited for every evaluation."""
+    return timings.get(key, timings.get("eval_s", 0.0) if key == "eval_wait_s" else 0.0)
 
 
 @dataclasses.dataclass
@@ -30,6 +37,7 @@ class RunClock:
     this_call: dict = dataclasses.field(default_factory=lambda: dict.fromkeys(TIMING_KEYS, 0.0))
     earlier: dict = dataclasses.field(default_factory=_zero_cost)
     slowest_epoch_s: float = 0.0  # of this call's timed (not compiling) epochs, evaluation included
+    longest_eval_s: float = 0.0  # of this call's curve-group evaluations
 
     def add(self, key: str, seconds: float) -> None:
         self.this_call[key] += seconds
@@ -42,7 +50,7 @@ class RunClock:
         """The run's totals up to ``epoch``: the earlier calls' and this one's. This call's first epoch
         compiles, so its later ones alone count as timed training epochs."""
         return {
-            "timings": {k: self.earlier["timings"][k] + self.this_call[k] for k in TIMING_KEYS},
+            "timings": {k: _earlier(self.earlier["timings"], k) + self.this_call[k] for k in TIMING_KEYS},
             "train_epochs": self.earlier["train_epochs"] + max(0, epoch - self.start_epoch - 1),
             "calls": self.earlier["calls"] + 1,
             "wall_s": self.earlier["wall_s"] + time.perf_counter() - self.t_call,
@@ -59,7 +67,7 @@ class RunClock:
             "timings_this_call": dict(self.this_call),
             "calls": cost["calls"],
             "wall_s": cost["wall_s"],
-            "eval_share": t["eval_s"] / cost["wall_s"],
+            "eval_share": t["eval_wait_s"] / cost["wall_s"],  # of the wall-clock, waiting for evaluation
             "updates_per_s_per_seed": (
                 steps_per_epoch * cost["train_epochs"] / t["train_s"] if t["train_s"] > 0 else None
             ),
