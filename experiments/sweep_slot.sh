@@ -10,7 +10,8 @@
 # 2. Restores unfinished lane groups from runs_carry/*.tgz.part* (and /tmp/runs_carry, see run_leg.sh
 #    --stage) and finished cells from runs_carry/results.tgz, when this machine lacks them.
 # 3. Runs the sweep in runs/study with --time_budget_s, env by env, until SECONDS after its start minus
-#    MARGIN (default 60 s); a stopped group resumes from its checkpoint on the next call.
+#    MARGIN (default 60 s; SWEEP_BUDGET=S gives each env's sweep S seconds instead, e.g. 0: one epoch, then
+#    a resumable stop); a stopped group resumes from its checkpoint on the next call.
 # 4. Ships $OUT/results.tgz (every finished cell: summary, curve), $OUT/logs.tgz and, for each unfinished group, its run
 #    with only the newest step checkpoint as 15 MiB pieces NAME.tgz.partNN. An IQL group of 3 hopper cells
 #    × 4 seeds packs to ~42 MiB: with the working tree and the wheels that is more than one 64 MiB call
@@ -66,7 +67,7 @@ while read -r env kinds tasks; do
   while ! ready $env && [ $(( $(date +%s) - T0 )) -lt $(( SECONDS_TOTAL - MARGIN - 60 )) ]; do sleep 5; done
   ready $env || break
   LEFT=$(( SECONDS_TOTAL - ($(date +%s) - T0) - MARGIN ))
-  [ $LEFT -lt 60 ] && break
+  if [ -n "${SWEEP_BUDGET:-}" ]; then LEFT=$SWEEP_BUDGET; elif [ $LEFT -lt 60 ]; then break; fi
   echo "sweep_slot: $env's cells, budget $LEFT s"
   ARGS=(); for a in "$@"; do [[ $a == --tasks=* ]] || ARGS+=("$a"); done
   python3 -m experiments.sweep "${ARGS[@]}" --tasks=$tasks --workdir=runs/study --time_budget_s=$LEFT \

@@ -1,0 +1,68 @@
+"""experiments/sweep_slot.sh, the shell of a study's time-limited slots: a group stopped by the budget ships
+as pieces, resumes on a fresh machine to the result of an uninterrupted slot, and a finished cell restored
+from results.tgz is skipped."""
+
+import json
+import os
+import pathlib
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+CELL = "bc-alone-hopper-medium-v2"
+# 400 tiny epochs (a checkpoint every 10): more than the 2 s the first slot's sweep gets
+FLAGS = (
+    "--tasks=hopper-medium-v2 --algos=bc --variants=alone --num_seeds=2 --epochs=400 --steps_per_epoch=5 "
+    "--batch_size=16 --eval_episodes=1 --eval_every=100 --last_k=1 --dataset_size=3000 --eval_backend=cpu"
+).split()
+
+
+def _slot(machine: pathlib.Path, out: pathlib.Path, carry: pathlib.Path | None = None, **env) -> str:
+    """One slot on a fresh 'machine' (an empty folder), with ``carry``'s files as its runs_carry."""
+    machine.mkdir()
+    if carry is not None:
+        shutil.copytree(carry, machine / "runs_carry")
+    path = f"{pathlib.Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"  # python3: this interpreter
+    full_env = {**os.environ, "PATH": path, "PYTHONPATH": str(REPO), "OUT": str(out), "MARGIN": "5", **env}
+    proc = subprocess.run(
+        ["bash", str(REPO / "experiments" / "sweep_slot.sh"), "300", *FLAGS],
+        cwd=machine,
+        env=full_env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return proc.stdout
+
+
+def _result(machine: pathlib.Path) -> tuple[dict, list[str]]:
+    d = machine / "runs" / "study" / "results" / CELL
+    return json.loads((d / "summary.json").read_text()), (d / "metrics.jsonl").read_text().splitlines()
+
+
+@pytest.mark.slow
+def test_a_slot_stopped_by_its_budget_resumes_elsewhere_to_the_uninterrupted_result(tmp_path):
+    out = _slot(tmp_path / "a", tmp_path / "out_a", SWEEP_BUDGET="2")
+    assert f"stopped in {CELL}" in out
+    shipped = sorted(p.name for p in (tmp_path / "out_a").iterdir())
+    assert shipped == ["bc-alone-hopper-medium-v2.tgz.part00", "logs.tgz"]  # no cell finished: no results.tgz
+
+    out = _slot(tmp_path / "b", tmp_path / "out_b", carry=tmp_path / "out_a")
+    assert f"restored {CELL}" in out and "done now: 1, done before: 0, left: 0" in out
+    assert (tmp_path / "out_b" / "results.tgz").is_file()
+    _slot(tmp_path / "c", tmp_path / "out_c")  # the same slot, never interrupted
+    resumed, resumed_rows = _result(tmp_path / "b")
+    straight, straight_rows = _result(tmp_path / "c")
+    assert resumed["calls"] == 2 and straight["calls"] == 1
+    assert resumed_rows == straight_rows  # every epoch's metrics and scores, each once
+    for key in ("last_k_score_per_seed", "best_score_per_seed", "data"):
+        assert resumed[key] == straight[key], key
+
+    # A machine given the finished cells (results.tgz) skips them.
+    out = _slot(tmp_path / "d", tmp_path / "out_d", carry=tmp_path / "out_b")
+    assert "done now: 0, done before: 1, left: 0" in out
+    assert not (tmp_path / "d" / "runs" / "study" / "runs").exists()  # nothing trained
