@@ -47,6 +47,8 @@ SUMMARY_STATS = {  # column -> the comparison row it shows
     "complete episodes": "complete episodes",
     "mean length": "mean episode length",
     "transitions": "transitions",
+    "normalised return std": "normalised return std",  # shown, not checked
+    "best episode": "normalised best episode",  # shown, not checked (reports before it existed: —)
 }
 
 
@@ -125,7 +127,9 @@ def _report_or_skip(task: str) -> dict:
         return {"task": task, "skipped": str(e), "passed": None}
 
 
-def _cell(row: dict) -> str:
+def _cell(row: dict | None) -> str:
+    if row is None:
+        return "—"
     mark = {True: "", False: " ✗", None: ""}[row["passed"]]
     return f"{_fmt(row['ours'])} / {_fmt(row['d4rl'])}{mark}"
 
@@ -151,7 +155,7 @@ def summary_table(docs: list[dict]) -> str:
     lines = [
         f"{origin}. Each cell: ours / D4RL v2's; ✗ marks a statistic outside its "
         "tolerance (return ±3 points, ±5 for medium-replay and medium-expert; episodes, mean length and "
-        "medium-replay size ±20 %).",
+        "medium-replay size ±20 %); the return std and the best episode (normalised points) are shown, not checked.",
         "",
         "| task | " + " | ".join(SUMMARY_STATS) + " | verdict |",
         "|---" * (len(SUMMARY_STATS) + 2) + "|",
@@ -161,7 +165,7 @@ def summary_table(docs: list[dict]) -> str:
             lines.append(f"| {r['task']} |" + " |" * len(SUMMARY_STATS) + " skipped |")
             continue
         by_name = {row["statistic"]: row for row in r["rows"]}
-        cells = [_cell(by_name[name]) for name in SUMMARY_STATS.values()]
+        cells = [_cell(by_name.get(name)) for name in SUMMARY_STATS.values()]
         lines.append(f"| {r['task']} | " + " | ".join(cells) + f" | {'pass' if r['passed'] else 'FAIL'} |")
     return "\n".join(lines)
 

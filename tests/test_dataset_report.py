@@ -44,6 +44,12 @@ def test_statistics_count_complete_episodes_only():
     norm = data.normalized_score("hopper", np.array([3.0, 6.0, 9.0]))
     assert s["normalized_mean"] == pytest.approx(norm.mean())
     assert s["normalized_std"] == pytest.approx(norm.std())
+    assert (s["return_min"], s["return_max"]) == (3.0, 9.0)
+    rows = {r.statistic: r for r in compare(s, get_target("hopper-medium-replay-v2"))}
+    best, worst = rows["normalised best episode"], rows["normalised worst episode"]
+    assert (best.ours, worst.ours) == pytest.approx((norm.max(), norm.min()))
+    assert best.d4rl == pytest.approx(98.7, abs=0.05) and worst.d4rl == pytest.approx(0.6, abs=0.05)  # published
+    assert best.passed is None and worst.passed is None  # shown, not checked
 
 
 def test_statistics_without_a_complete_episode_are_nan_and_fail():
@@ -81,6 +87,7 @@ def test_table_has_the_15_tasks_and_their_published_normalised_means():
             assert t.approximate == bool(t.approximate_fields)
             assert t.return_tolerance == (5.0 if kind in ("medium-replay", "medium-expert") else 3.0)
             assert t.checks_transitions == (kind == "medium-replay")
+            assert t.return_min < t.return_mean < t.return_max
     exact = {t.task for t in TARGETS.values() if not t.approximate}
     assert exact == {"halfcheetah-medium-v2", "halfcheetah-medium-replay-v2", "halfcheetah-expert-v2"}
     with pytest.raises(ValueError, match="no D4RL v2 statistics for task 'hopper-full-replay-v2'"):

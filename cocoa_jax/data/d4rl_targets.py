@@ -43,6 +43,8 @@ class D4RLTarget:
     mean_episode_length: float
     return_mean: float  # raw, over complete episodes
     return_std: float  # raw, population std
+    return_min: float  # raw, the worst complete episode
+    return_max: float  # raw, the best complete episode
     approximate: bool = False
     approximate_fields: tuple[str, ...] = ()
 
@@ -73,33 +75,63 @@ class D4RLTarget:
         return self.kind == "medium-replay"
 
 
-def _t(task: str, n: int, eps: int, length: float, mean: float, std: float, approx: tuple[str, ...] = ()) -> D4RLTarget:
-    return D4RLTarget(f"{task}-v2", n, eps, length, mean, std, approximate=bool(approx), approximate_fields=approx)
+def _t(
+    task: str,
+    n: int,
+    eps: int,
+    length: float,
+    mean: float,
+    std: float,
+    extremes: tuple[float, float],
+    approx: tuple[str, ...] = (),
+) -> D4RLTarget:
+    return D4RLTarget(
+        f"{task}-v2", n, eps, length, mean, std, *extremes, approximate=bool(approx), approximate_fields=approx
+    )
 
 
 _EPS_LEN = ("complete_episodes", "mean_episode_length")
-_POOLED = ("transitions", "return_mean", "return_std")  # medium-expert: pooled medium+expert statistics
+# medium-expert: pooled medium+expert statistics (the extremes: medium's worst, expert's best episode)
+_POOLED = ("transitions", "return_mean", "return_std", "return_min", "return_max")
 
 TARGETS: dict[str, D4RLTarget] = {
     t.task: t
     for t in (
-        _t("halfcheetah-random", 1_000_000, 1000, 1000.0, -288.8, 80.4, _EPS_LEN),
-        _t("halfcheetah-medium", 1_000_000, 1000, 1000.0, 4770.3, 355.8),
-        _t("halfcheetah-medium-replay", 202_000, 202, 1000.0, 3093.3, 1680.7),
-        _t("halfcheetah-expert", 1_000_000, 1000, 1000.0, 10656.4, 441.7),
-        _t("halfcheetah-medium-expert", 2_000_000, 2000, 1000.0, 7713.4, 2970.2, _POOLED),
-        _t("hopper-random", 1_000_000, 45_239, 22.1, 18.4, 17.5, _EPS_LEN),
-        _t("hopper-medium", 1_000_000, 2186, 457.4, 1422.1, 379.0, _EPS_LEN),
-        _t("hopper-medium-replay", 402_000, 2041, 197.0, 467.3, 511.0, ("mean_episode_length",)),
-        _t("hopper-expert", 1_000_000, 1027, 973.2, 3511.4, 328.6, _EPS_LEN),
+        _t("halfcheetah-random", 1_000_000, 1000, 1000.0, -288.8, 80.4, (-526.0, -85.4), _EPS_LEN),
+        _t("halfcheetah-medium", 1_000_000, 1000, 1000.0, 4770.3, 355.8, (-310.2, 5309.4)),
+        _t("halfcheetah-medium-replay", 202_000, 202, 1000.0, 3093.3, 1680.7, (-638.5, 4985.1)),
+        _t("halfcheetah-expert", 1_000_000, 1000, 1000.0, 10656.4, 441.7, (2045.8, 11252.0)),
+        _t("halfcheetah-medium-expert", 2_000_000, 2000, 1000.0, 7713.4, 2970.2, (-310.2, 11252.0), _POOLED),
+        _t("hopper-random", 1_000_000, 45_239, 22.1, 18.4, 17.5, (2.9, 292.6), _EPS_LEN),
+        _t("hopper-medium", 1_000_000, 2186, 457.4, 1422.1, 379.0, (315.9, 3222.4), _EPS_LEN),
+        _t("hopper-medium-replay", 402_000, 2041, 197.0, 467.3, 511.0, (-1.4, 3192.9), ("mean_episode_length",)),
+        _t("hopper-expert", 1_000_000, 1027, 973.2, 3511.4, 328.6, (1645.3, 3759.1), _EPS_LEN),
         # transitions: 1,999,906 if the medium file came first when stitching, 1,999,494 if the expert one did
-        _t("hopper-medium-expert", 1_999_906, 3213, 622.3, 2089.9, 1040.0, _POOLED + ("mean_episode_length",)),
-        _t("walker2d-random", 1_000_000, 48_907, 20.4, 1.87, 5.81, _EPS_LEN),
-        _t("walker2d-medium", 1_000_000, 1190, 840.3, 2852.1, 1095.4, _EPS_LEN),
-        _t("walker2d-medium-replay", 302_000, 1093, 276.3, 682.7, 896.0, ("mean_episode_length",)),
-        _t("walker2d-expert", 1_000_000, 1000, 999.2, 4920.5, 136.4, _EPS_LEN),
+        _t(
+            "hopper-medium-expert",
+            1_999_906,
+            3213,
+            622.3,
+            2089.9,
+            1040.0,
+            (315.9, 3759.1),
+            _POOLED + ("mean_episode_length",),
+        ),
+        _t("walker2d-random", 1_000_000, 48_907, 20.4, 1.87, 5.81, (-17.0, 75.0), _EPS_LEN),
+        _t("walker2d-medium", 1_000_000, 1190, 840.3, 2852.1, 1095.4, (-6.6, 4226.9), _EPS_LEN),
+        _t("walker2d-medium-replay", 302_000, 1093, 276.3, 682.7, 896.0, (-50.2, 4132.0), ("mean_episode_length",)),
+        _t("walker2d-expert", 1_000_000, 1000, 999.2, 4920.5, 136.4, (763.4, 5011.7), _EPS_LEN),
         # transitions: 1,999,995 (medium first) or 1,999,214 (expert first)
-        _t("walker2d-medium-expert", 1_999_995, 2190, 912.9, 3796.6, 1312.3, _POOLED + ("mean_episode_length",)),
+        _t(
+            "walker2d-medium-expert",
+            1_999_995,
+            2190,
+            912.9,
+            3796.6,
+            1312.3,
+            (-6.6, 5011.7),
+            _POOLED + ("mean_episode_length",),
+        ),
     )
 }
 
@@ -172,6 +204,8 @@ def dataset_statistics(raw: RawDataset, env: str | None = None) -> dict[str, flo
         "episode_length_std": len_std,
         "return_mean": ret_mean,
         "return_std": ret_std,
+        "return_min": float(returns.min()) if returns.size else math.nan,
+        "return_max": float(returns.max()) if returns.size else math.nan,
         "normalized_mean": norm_mean,
         "normalized_std": norm_std,
     }
@@ -235,4 +269,17 @@ def compare(stats: dict[str, float | int], target: D4RLTarget) -> list[Compariso
             within_absolute(float(stats["normalized_mean"]), target.normalized_mean, tol),
         ),
         ComparisonRow("normalised return std", float(stats["normalized_std"]), target.normalized_std, "", None),
+        *_extreme_rows(stats, target),
+    ]
+
+
+def _extreme_rows(stats: dict[str, float | int], target: D4RLTarget) -> list[ComparisonRow]:
+    """The best and worst complete episode in normalised points, for information: a file can match D4RL's
+    mean and still hold fewer good episodes (a policy weighted towards the best actions then has less to go on)."""
+    if "return_max" not in stats:
+        return []
+    norm = lambda x: float(normalized_score(target.env, float(x)))
+    return [
+        ComparisonRow("normalised best episode", norm(stats["return_max"]), norm(target.return_max), "", None),
+        ComparisonRow("normalised worst episode", norm(stats["return_min"]), norm(target.return_min), "", None),
     ]
