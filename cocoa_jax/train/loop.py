@@ -133,10 +133,10 @@ def train(
 
     ``time_budget_s``: return, resumable, at the first epoch boundary where another epoch as slow as
     the slowest so far (its evaluation included, and the rest of a curve group's evaluation in flight)
-    would end past this many seconds of the call (data loading and COCOA fitting count). The pending learning-curve group is scored first (a snapshot's
-    score does not depend on when or with whom it is evaluated), so the last checkpoint holds no
-    curve snapshots: the smallest a run gets, to carry between machines. Its evaluation and the save
-    come on top of the budget.
+    would end past this many seconds of the call (data loading and COCOA fitting count). The pending
+    learning-curve group is scored first (a snapshot's score does not depend on when or with whom it is
+    evaluated), so the last checkpoint holds no curve snapshots: the smallest a run gets, to carry
+    between machines. Its evaluation and the save come on top of the budget.
     """
     clock = RunClock(budget_s=time_budget_s)
     workdir = pathlib.Path(workdir).expanduser()
