@@ -204,6 +204,7 @@ REPORTS = (
     "2026-12-22/datasets/d4rl_match_v5_halfcheetah.json",
     "2026-12-22/datasets/d4rl_match_v6_hopper.json",
     "2026-12-24/datasets/d4rl_match_v8_walker2d.json",
+    "2026-12-25/datasets/d4rl_match_v8_replay.json",
 )
 
 
