@@ -232,30 +232,35 @@ def test_run_defaults_follow_the_kit_scripts():
     with pytest.raises(ValueError, match="eval_episodes must be >= 1"):
         TrainConfig(algo="bc", eval_episodes=0)
     # the CLI leaves them to the config unless given
-    cases = ((["--algo=bc"], "200 20"), (["--algo=cql"], "1000 10"), (["--algo=bc", "--eval_episodes=4"], "200 4"))
-    for args, want in cases:
-        assert _cli_config(args, "c.epochs, c.eval_episodes") == want.split()
+    runs = "c.epochs, c.eval_episodes"
     # --layernorm switches LN on in the algorithm's own networks and changes nothing else
+    nets = "n.layernorm, n.init, *n.hidden_dims"
     cases = (
-        (["--algo=iql"], "False orthogonal 256 256"),
-        (["--algo=iql", "--layernorm"], "True orthogonal 256 256"),
-        (["--algo=cql", "--layernorm"], "True torch 256 256 256"),
+        (["--algo=bc"], runs, "200 20"),
+        (["--algo=cql"], runs, "1000 10"),
+        (["--algo=bc", "--eval_episodes=4"], runs, "200 4"),
+        (["--algo=iql"], nets, "False orthogonal 256 256"),
+        (["--algo=iql", "--layernorm"], nets, "True orthogonal 256 256"),
+        (["--algo=cql", "--layernorm"], nets, "True torch 256 256 256"),
     )
-    for args, want in cases:
-        assert _cli_config(args, "n.layernorm, n.init, *n.hidden_dims") == want.split()
+    got = _cli_configs([(args, fields) for args, fields, _ in cases])
+    assert got == [want.split() for _, _, want in cases]
 
 
-def _cli_config(args: list[str], fields: str) -> list[str]:
-    """``print(fields)`` with ``c = experiments.train.build_config()`` under ``args`` and ``n`` its networks'
-    config, in a fresh process: experiments.train and experiments.train_behavior define clashing absl flags."""
-    code = (
-        "from absl import flags; from experiments import train as t; "
-        f"flags.FLAGS(['x', '--workdir=w', *{args!r}]); "
-        f"c = t.build_config(); n = c.algo_config().net_config(); print({fields})"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
+def _cli_configs(cases: list[tuple[list[str], str]]) -> list[list[str]]:
+    """Per case ``(args, fields)``: ``print(fields)`` with ``c = experiments.train.build_config()`` under
+    ``args`` (the flags reset to their defaults first) and ``n`` its networks' config; in one fresh process,
+    since experiments.train and experiments.train_behavior define clashing absl flags."""
+    lines = ["from absl import flags", "from experiments import train as t"]
+    for args, fields in cases:
+        lines += [
+            "flags.FLAGS.unparse_flags()",
+            f"flags.FLAGS(['x', '--workdir=w', *{args!r}])",
+            f"c = t.build_config(); n = c.algo_config().net_config(); print({fields})",
+        ]
+    out = subprocess.run([sys.executable, "-c", "\n".join(lines)], capture_output=True, text=True, cwd=REPO)
     assert out.returncode == 0, out.stderr
-    return out.stdout.split()
+    return [line.split() for line in out.stdout.splitlines()]
 
 
 def test_only_iql_scales_the_rewards(hopper_file):
