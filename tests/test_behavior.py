@@ -173,6 +173,8 @@ def _kill_at(checkpoint):
     return log_fn
 
 
+# slow: behaviour-policy training is rare (the policies are shipped)
+@pytest.mark.slow
 def test_killed_sac_run_resumes_to_the_uninterrupted_result(tmp_path):
     """Killed after chunk 3's log line (state saved every 2, so chunk 3 is recomputed), resumed: same log, actor."""
     cfg = _tiny_cfg(eval_episodes=0)
@@ -201,6 +203,8 @@ def test_killed_sac_run_resumes_to_the_uninterrupted_result(tmp_path):
         sac.train(_tiny_cfg(eval_episodes=0, buffer_size=1024), tmp_path / "b", env=ToyEnv(10))
 
 
+# slow: behaviour-policy training is rare (the policies are shipped)
+@pytest.mark.slow
 def test_sac_run_extended_by_total_steps_equals_the_longer_run(tmp_path):
     """A finished run resumed with a larger total_steps continues the same program: its checkpoints are
     those of a run started with the larger total; a smaller total is refused."""

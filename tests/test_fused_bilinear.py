@@ -141,6 +141,8 @@ def test_block_fused_equals_plain_float32_real_widths():
     assert _max_rel(g, g_ref) < 1e-4
 
 
+# slow: the opt-in fused head through the whole NetConfig; the block-level tests above pin its math
+@pytest.mark.slow
 def test_netconfig_fused_head_same_params_outputs_and_grads():
     kw = dict(cocoa=True, hidden_dims=(16,), tr_hidden_dims=(8, 6), embedding_dim=5)
     plain, fused = (make_critic(NetConfig(**kw, fused_head=f), num_critics=2) for f in (False, True))
