@@ -143,11 +143,15 @@ def _provenance(meta: dict) -> str:
 
 def summary_table(docs: list[dict]) -> str:
     """One row per task: ours / D4RL's for each statistic (✗: outside its tolerance), and the verdict. Of
-    several report documents, a later one's tasks replace the earlier ones' rows (in their place)."""
+    several report documents, a later one's tasks replace the earlier ones' rows; rows in D4RL's task order."""
+    from cocoa_jax.data.d4rl_targets import TARGETS
+
     reports, source = {}, {}
     for i, doc in enumerate(docs):
         for r in doc["reports"]:
             reports[r["task"]], source[r["task"]] = r, i
+    order = {t: j for j, t in enumerate(TARGETS)}  # D4RL's tasks in their usual order, whichever file holds them
+    reports = dict(sorted(reports.items(), key=lambda kv: order.get(kv[0], len(order))))
     origin = _provenance(docs[0]["meta"])
     for i, doc in enumerate(docs[1:], start=1):
         tasks = ", ".join(t for t, s in source.items() if s == i)

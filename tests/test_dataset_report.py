@@ -196,14 +196,8 @@ def test_report_cli_on_a_file(tmp_path, capsys):
 
 
 # in the order DATASETS.md renders them: a later report's rows replace an earlier one's
-REPORTS = (
-    "2026-12-18/datasets/d4rl_match_v2.json",
-    "2026-12-18/datasets/d4rl_match_v3_halfcheetah.json",
-    "2026-12-18/datasets/d4rl_match_v3_walker2d.json",
-    "2026-12-22/datasets/d4rl_match_v4_hopper.json",
-    "2026-12-22/datasets/d4rl_match_v5_halfcheetah.json",
-    "2026-12-22/datasets/d4rl_match_v6_hopper.json",
-    "2026-12-24/datasets/d4rl_match_v8_walker2d.json",
+REPORTS = (  # version 8 (current): 12 files, then the 3 medium-replay ones
+    "2026-12-25/datasets/d4rl_match_v8_rest.json",
     "2026-12-25/datasets/d4rl_match_v8_replay.json",
 )
 
