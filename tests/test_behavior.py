@@ -136,6 +136,8 @@ def test_updates_schedule_runs_its_chunks_with_their_counts_and_old_runs_resume(
     assert sac.train(longer, tmp_path / "b", env=ToyEnv(10))["checkpoint"] == 5
 
 
+# slow: behaviour-policy training is rare (the policies are shipped)
+@pytest.mark.slow
 def test_tiny_sac_run_learns_checkpoints_and_provenance(tmp_path):
     cfg = _tiny_cfg(total_steps=256 + 12 * 128, updates_per_step=8, eval_episodes=16, eval_every=6)
     lines = []

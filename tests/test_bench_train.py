@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -28,6 +30,8 @@ def _bench(tmp_path, repeats: int) -> dict:
     return json.loads(out.read_text())["rows"][0]
 
 
+# slow: a benchmark script's smoke run; the updates themselves are tested in tests/test_algos_*.py
+@pytest.mark.slow
 def test_metrics_are_the_first_updates_whatever_the_repeats(tmp_path):
     # The timed runs continue from the warm-up's state; the reported metrics are the warm-up's own, so a
     # row timed once and one timed three times on the same data and keys report the same numbers.

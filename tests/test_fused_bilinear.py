@@ -227,6 +227,8 @@ def _bf16_dots(fn, *args):
     return low, [e for e in dots if e not in low]
 
 
+# slow: the opt-in bf16 head; the float32 and float64 checks of the fused head stay in the suite
+@pytest.mark.slow
 def test_bf16_head_gemms_take_bf16_operands_and_match_float64():
     """bf16 activations, float32 parameters at K = T = 256, d = 32 (N = 8192), R = 64.
 
