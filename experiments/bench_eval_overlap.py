@@ -119,7 +119,9 @@ def main(argv):
     if FLAGS.dataset is None:
         for task in FLAGS.tasks:
             train_cli.generate_dataset(task)
-    made_by = sweep._provenance() | {"command": _command(sys.argv)}  # the code as it starts
+    made_by = sweep._provenance() | {
+        "command": train_cli.command_line("experiments.bench_eval_overlap", sys.argv)
+    }  # the code as it starts
     workdir = pathlib.Path(FLAGS.workdir)
     warm_up(base, groups[0], workdir)
     rows = [run_mode(m, base, groups[0], workdir) for m in FLAGS.modes]
@@ -128,17 +130,6 @@ def main(argv):
         atomic_write_json(pathlib.Path(FLAGS.out), {**made_by, "tasks": [c.task for c in groups[0]], "rows": rows})
         print(f"wrote {FLAGS.out}")
     return 0
-
-
-def _command(argv: list[str]) -> str:
-    """The command line, absolute paths (machine-specific) as <FLAG>."""
-    import os
-
-    args = []
-    for arg in argv[1:]:
-        name, sep, value = arg.partition("=")
-        args.append(f"{name}=<{name.lstrip('-')}>" if sep and os.path.isabs(value) else arg)
-    return " ".join(["python -m experiments.bench_eval_overlap", *args])
 
 
 if __name__ == "__main__":

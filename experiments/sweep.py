@@ -64,17 +64,6 @@ def _grid() -> dict[str, list]:
     return grid
 
 
-def _command(argv: list[str]) -> str:
-    """The command line ``argv`` for the results, with absolute paths (machine-specific) as <FLAG>."""
-    import os
-
-    args = []
-    for arg in argv[1:]:
-        name, sep, value = arg.partition("=")
-        args.append(f"{name}=<{name.lstrip('-')}>" if sep and os.path.isabs(value) else arg)
-    return " ".join(["python -m experiments.sweep", *args])
-
-
 def main(argv):
     del argv
     if FLAGS.workdir is None:
@@ -93,7 +82,12 @@ def main(argv):
             for task in tasks:
                 train_cli.generate_dataset(task)
         out = sweep.run_sweep(
-            base, todo, FLAGS.workdir, time_budget_s=FLAGS.time_budget_s, lanes=FLAGS.lanes, command=_command(sys.argv)
+            base,
+            todo,
+            FLAGS.workdir,
+            time_budget_s=FLAGS.time_budget_s,
+            lanes=FLAGS.lanes,
+            command=train_cli.command_line("experiments.sweep", sys.argv),
         )
     except DatasetError as e:  # a bad or mismatched dataset: the message names file, key and expectation
         raise SystemExit(f"error: {e}") from None

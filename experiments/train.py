@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 
 from absl import app, flags
 
@@ -290,6 +291,16 @@ def set_up_process() -> None:
     if FLAGS.matmul_precision != "default":
         jax.config.update("jax_default_matmul_precision", FLAGS.matmul_precision)
     logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs every save at INFO
+
+
+def command_line(module: str, argv: list[str]) -> str:
+    """``python -m module`` with ``argv``'s arguments, for a result's record: absolute paths (machine-specific)
+    as <FLAG>."""
+    args = []
+    for arg in argv[1:]:
+        name, sep, value = arg.partition("=")
+        args.append(f"{name}=<{name.lstrip('-')}>" if sep and os.path.isabs(value) else arg)
+    return " ".join([f"python -m {module}", *args])
 
 
 def generate_dataset(task: str) -> None:

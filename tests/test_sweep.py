@@ -178,8 +178,8 @@ def test_a_lane_study_packs_cells_into_one_program_and_cuts_each_cells_result(tm
 
 def test_the_sweep_records_its_command_without_machine_paths():
     code = (
-        "from experiments import sweep; "
-        "print(sweep._command(['sweep.py', '--algos=bc', '--workdir=/abs/study', '--dataset=rel/x.hdf5', '--lanes']))"
+        "from experiments import train; argv = ['sweep.py', '--algos=bc', '--workdir=/abs/study', "
+        "'--dataset=rel/x.hdf5', '--lanes']; print(train.command_line('experiments.sweep', argv))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == ("python -m experiments.sweep --algos=bc --workdir=<workdir> --dataset=rel/x.hdf5 --lanes")

@@ -93,6 +93,7 @@ def _t(
 _EPS_LEN = ("complete_episodes", "mean_episode_length")
 # medium-expert: pooled medium+expert statistics (the extremes: medium's worst, expert's best episode)
 _POOLED = ("transitions", "return_mean", "return_std", "return_min", "return_max")
+_POOLED_LEN = _POOLED + ("mean_episode_length",)  # and the mean length derived (hopper, walker2d)
 
 TARGETS: dict[str, D4RLTarget] = {
     t.task: t
@@ -107,31 +108,13 @@ TARGETS: dict[str, D4RLTarget] = {
         _t("hopper-medium-replay", 402_000, 2041, 197.0, 467.3, 511.0, (-1.4, 3192.9), ("mean_episode_length",)),
         _t("hopper-expert", 1_000_000, 1027, 973.2, 3511.4, 328.6, (1645.3, 3759.1), _EPS_LEN),
         # transitions: 1,999,906 if the medium file came first when stitching, 1,999,494 if the expert one did
-        _t(
-            "hopper-medium-expert",
-            1_999_906,
-            3213,
-            622.3,
-            2089.9,
-            1040.0,
-            (315.9, 3759.1),
-            _POOLED + ("mean_episode_length",),
-        ),
+        _t("hopper-medium-expert", 1_999_906, 3213, 622.3, 2089.9, 1040.0, (315.9, 3759.1), _POOLED_LEN),
         _t("walker2d-random", 1_000_000, 48_907, 20.4, 1.87, 5.81, (-17.0, 75.0), _EPS_LEN),
         _t("walker2d-medium", 1_000_000, 1190, 840.3, 2852.1, 1095.4, (-6.6, 4226.9), _EPS_LEN),
         _t("walker2d-medium-replay", 302_000, 1093, 276.3, 682.7, 896.0, (-50.2, 4132.0), ("mean_episode_length",)),
         _t("walker2d-expert", 1_000_000, 1000, 999.2, 4920.5, 136.4, (763.4, 5011.7), _EPS_LEN),
         # transitions: 1,999,995 (medium first) or 1,999,214 (expert first)
-        _t(
-            "walker2d-medium-expert",
-            1_999_995,
-            2190,
-            912.9,
-            3796.6,
-            1312.3,
-            (-6.6, 5011.7),
-            _POOLED + ("mean_episode_length",),
-        ),
+        _t("walker2d-medium-expert", 1_999_995, 2190, 912.9, 3796.6, 1312.3, (-6.6, 5011.7), _POOLED_LEN),
     )
 }
 
