@@ -119,7 +119,7 @@ def main(argv):
     if FLAGS.dataset is None:
         for task in FLAGS.tasks:
             train_cli.generate_dataset(task)
-    made_by = sweep._provenance() | {
+    made_by = sweep.provenance() | {
         "command": train_cli.command_line("experiments.bench_eval_overlap", sys.argv)
     }  # the code as it starts
     workdir = pathlib.Path(FLAGS.workdir)

@@ -189,7 +189,7 @@ def test_a_sweep_reads_its_provenance_once_when_it_starts(tmp_path, monkeypatch)
     # the commit checked out while a long sweep runs is not the code that ran: every cell of one call
     # carries what was there at its start
     reads = iter(range(1, 100))
-    monkeypatch.setattr(sweep, "_provenance", lambda: {"commit": f"c{next(reads)}", "card": "CPU", "jax": "x"})
+    monkeypatch.setattr(sweep, "provenance", lambda: {"commit": f"c{next(reads)}", "card": "CPU", "jax": "x"})
     todo = sweep.cells(["bc", "iql"], ["alone"], ["hopper-medium-v2"])
     sweep.run_sweep({"num_seeds": 2}, todo, tmp_path, progress=False, train_fn=FakeTrain())
     commits = {json.loads((tmp_path / "results" / c.name / "summary.json").read_text())["commit"] for c in todo}
@@ -197,7 +197,7 @@ def test_a_sweep_reads_its_provenance_once_when_it_starts(tmp_path, monkeypatch)
     # the real one names this checkout's commit, marked +dirty where tracked files differ from it
     here = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     monkeypatch.undo()
-    real = sweep._provenance()
+    real = sweep.provenance()
     assert real["card"] == "CPU"  # the tests run on the CPU backend
     if here:
         assert real["commit"].split("+")[0] == here

@@ -151,7 +151,7 @@ def _fitted(run_dir: pathlib.Path) -> bool:
     return (run_dir / "checkpoints" / "cocoa_models").exists()
 
 
-def _provenance() -> dict[str, Any]:
+def provenance() -> dict[str, Any]:
     """The code and card a result comes from, read when the sweep starts (the commit checked out later need
     not be the one that ran); ``+dirty`` marks tracked files changed since that commit."""
     import jax
@@ -274,7 +274,7 @@ def run_sweep(
     workdir = pathlib.Path(workdir).expanduser()
     runs, results = workdir / "runs", workdir / "results"
     start, models = time.monotonic(), _Models()
-    made_by = _provenance() | ({} if command is None else {"command": command})
+    made_by = provenance() | ({} if command is None else {"command": command})
     for cell in todo:  # fits already on disk, from an earlier call
         models.add(cell_config(base, cell), runs / cell.name)
     skipped = [c.name for c in todo if (results / c.name / "summary.json").exists()]
