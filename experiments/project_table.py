@@ -12,8 +12,8 @@ the lesser of ``updates / r``, with r the per-lane rate measured for the fewest 
 runs in a row: both bound its time from above. IQL has no random-task entries in the paper (9 cells).
 These hours are training only. ``--measured=DIR`` (e.g. ``benchmarks/table1``) adds, per algorithm and
 variant, the factor that complete GPU runs of DIR took over their training time (wall-clock / train_s,
-one value per run or lane group: evaluation, compiling, model fitting and checkpoints), and the hours
-with it where it was measured.
+one value per run or lane group: evaluation, compiling, model fitting and checkpoints; only the runs
+that evaluated in the background where there are some), and the hours with it where it was measured.
 """
 
 from __future__ import annotations
@@ -63,10 +63,18 @@ def _provenance(run_dir: Path) -> dict:
     return json.loads(path.read_text()) if path.is_file() else {}
 
 
+def _background(timings: dict) -> bool:
+    """Whether a run's curve evaluations ran beside its training (it waited less than they took)."""
+    return "eval_wait_s" in timings and timings["eval_wait_s"] < timings.get("eval_s", 0.0)
+
+
 def measured_overhead(results_dir: str) -> dict[tuple[str, str], tuple[float, int]]:
     """(algo, variant) -> (mean wall-clock / training time, runs) over the complete GPU runs of the cells
-    under ``results_dir`` (each ``*/summary.json``); the cells of one lane group count once."""
+    under ``results_dir`` (each ``*/summary.json``); the cells of one lane group count once. Where some
+    runs evaluated in the background (``--async_eval``, the default on accelerators), only those count:
+    they are what the current trainer costs, and the runs that waited for every evaluation are not."""
     ratios: dict[tuple[str, str], dict[str, float]] = {}
+    background: dict[tuple[str, str], dict[str, float]] = {}
     for path in sorted(Path(results_dir).glob("*/summary.json")):
         s = json.loads(path.read_text())
         train_s = s.get("timings", {}).get("train_s") or 0.0
@@ -76,6 +84,9 @@ def measured_overhead(results_dir: str) -> dict[tuple[str, str], tuple[float, in
         variant = s.get("variant") or ("cocoa" if s.get("cocoa") else "alone")
         run = (s.get("lane_group") or {}).get("run") or str(path.parent.resolve())
         ratios.setdefault((s["algo"], variant), {})[run] = s["wall_s"] / train_s
+        if _background(s.get("timings", {})):
+            background.setdefault((s["algo"], variant), {})[run] = s["wall_s"] / train_s
+    ratios.update(background)
     return {k: (sum(v.values()) / len(v), len(v)) for k, v in ratios.items()}
 
 

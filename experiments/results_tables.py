@@ -237,6 +237,11 @@ def _bench_command(flags: dict, source: str, extra: str | None) -> str:
     return " ".join(parts + [f"--out={Path(source).name}"])
 
 
+def _key_order(key: str) -> tuple[int, int]:
+    """Benchmark items by number (B2 before B10), the others after them in the order they came (a stable sort)."""
+    return (0, int(key[1:])) if key[:1] == "B" and key[1:].isdigit() else (1, 0)
+
+
 def _script_item(key: str, command: str, files: list[str]) -> str:
     """The item of rows that one script call wrote, one file per row: ``dir/{a,b}.json`` when they share a folder."""
     folders = {str(Path(f).parent) for f in files}
@@ -277,6 +282,7 @@ class _Speed:
         self.rates: dict[str, float] = {}
         self.commands: dict[str, str] = {}
         self.bench_keys: dict[str, str] = {}
+        self.fixed_keys: set[str] = set()
         self.bench_files: dict[str, list[str]] = {}
 
     def authors_row(self, r: dict) -> list[str]:
@@ -331,7 +337,12 @@ class _Speed:
         # Rows one script call wrote (``command``: the call) share one item; others name their own file's.
         group = r.get("command", f)
         if group not in self.bench_keys:
-            self.bench_keys[group] = f"B{len(self.bench_keys) + 1}"
+            # a row's own "key" keeps a later benchmark's number when it joins an earlier table; the others
+            # number themselves in the order they appear
+            auto = sum(1 for g in self.bench_keys if g not in self.fixed_keys)
+            self.bench_keys[group] = r.get("key") or f"B{auto + 1}"
+            if "key" in r:
+                self.fixed_keys.add(group)
             self.bench_files[group] = []
         key = self.bench_keys[group]
         if f not in self.bench_files[group]:
@@ -394,7 +405,11 @@ class _Speed:
                 c[9] = self.target(r)
             out += [f"### {title}", ""] + table_lines(self.HEADER, [c for _, c in cells]) + [""]
         runs = list(self.runs)
-        out += ["Commands (the files the numbers are read from, under `benchmarks/`):", "", *self.commands.values()]
+        out += [
+            "Commands (the files the numbers are read from, under `benchmarks/`):",
+            "",
+            *(self.commands[k] for k in sorted(self.commands, key=_key_order)),
+        ]
         if runs:
             out.append(f"- **{runs[0]}**-**{runs[-1]}**: the score table's commands.")
         return out + ["", "Notes:", "", *[f"- {n}" for n in self.sec["notes"]], ""]

@@ -61,11 +61,11 @@ def test_the_command_prints_the_table_and_writes_its_json(tmp_path, capsys):
     assert json.loads((tmp_path / "p.json").read_text())["total_hours"] == pytest.approx(9e6 / 1e3 / 3600)
 
 
-def _cell(root, name, card, wall_s, train_s, run=None, complete=True, algo="iql", cocoa=False):
+def _cell(root, name, card, wall_s, train_s, run=None, complete=True, algo="iql", cocoa=False, evals=None):
     d = root / name
     d.mkdir(parents=True)
     s = {"complete": complete, "algo": algo, "cocoa": cocoa, "card": card, "wall_s": wall_s,
-         "timings": {"train_s": train_s}}  # fmt: skip
+         "timings": {"train_s": train_s, **(evals or {})}}  # fmt: skip
     if run:
         s["lane_group"] = {"run": run}
     (d / "summary.json").write_text(json.dumps(s))
@@ -95,3 +95,16 @@ def test_measured_runs_price_evaluation_and_the_rest_of_the_wall_clock(tmp_path,
     out = capsys.readouterr().out
     assert "| iql | alone | 9 | 3 + 3 + 3 | 1000000 | 1000.0 | 2.5 | 2.50 (2) | 6.2 |" in out
     assert "with the measured wall-clock of iql-alone (training only elsewhere): 6.2 GPU-hours" in out
+
+
+def test_runs_that_evaluated_in_the_background_replace_those_that_waited(tmp_path):
+    """The current trainer evaluates beside training on a GPU: where such runs exist, the older runs that
+    waited for every evaluation (no eval_wait_s, or as long as eval_s) no longer set the factor."""
+    cells = tmp_path / "cells"
+    _cell(cells, "old", "NVIDIA H200", 660.0, 300.0, run="g1", evals={"eval_s": 250.0})  # 2.2, waited
+    _cell(cells, "wait", "NVIDIA H100", 400.0, 200.0, evals={"eval_s": 150.0, "eval_wait_s": 150.0})  # 2.0
+    _cell(cells, "bg", "NVIDIA H100", 400.0, 300.0, run="g2", evals={"eval_s": 170.0, "eval_wait_s": 20.0})  # 1.33
+    _cell(cells, "cql", "NVIDIA H100", 500.0, 250.0, algo="cql", evals={"eval_s": 100.0})  # none in background
+    got = project_table.measured_overhead(str(cells))
+    assert got[("iql", "alone")] == (pytest.approx(400.0 / 300.0), 1)
+    assert got[("cql", "alone")] == (2.0, 1)

@@ -238,3 +238,31 @@ def test_bench_rows_of_one_script_call_share_one_item(tmp_path):
     assert "Numbers: `d/{a,b}.json`." in text
     assert "- **B2** `python -m experiments.bench_train --algos=cql --variants=cocoa --seeds=1 --updates=20" in text
     assert text.count("**B1** `") == 1
+
+
+def test_a_row_with_its_own_key_keeps_it_and_the_others_keep_theirs(tmp_path):
+    """A benchmark added to an earlier table with ``key`` keeps that number; the rows after it number
+    themselves as before (B2, not B3), and the command items stay in numeric order."""
+
+    def bench(name, rate):
+        flags = {"algos": ["iql"], "variants": ["alone"], "seeds": ["1"], "updates": 20, "precision": "float32"}
+        row = {"algo": "iql", "variant": "alone", "seeds": 1, "updates": 20, "precision": "float32"}
+        row.update(compute_dtype="float32", updates_per_s_per_seed=rate, updates_per_s_total=rate)
+        _write(
+            tmp_path / "d" / f"{name}.json",
+            {"meta": {"device": "gpu NVIDIA H100 80GB HBM3", "flags": flags}, "rows": [row]},
+        )
+
+    for name, rate in (("old1", 100.0), ("new", 200.0), ("old2", 300.0)):
+        bench(name, rate)
+    sel = {"algo": "iql", "variant": "alone", "seeds": 1}
+    speed = [
+        {"id": "a", "source": "d/old1.json", "row": sel, "commit": "abc1234"},
+        {"id": "n", "source": "d/new.json", "row": sel, "commit": "abc1234", "key": "B9"},
+        {"id": "b", "source": "d/old2.json", "row": sel, "commit": "abc1234"},
+    ]
+    text = rt.render(_manifest([_run(tmp_path, best=(1.0, 0.0))], speed), tmp_path)
+    assert "| 100 | 100 | float32 | H100 | `abc1234` | bench, 20 updates |  | **B1** |" in text
+    assert "| 200 | 200 | float32 | H100 | `abc1234` | bench, 20 updates |  | **B9** |" in text
+    assert "| 300 | 300 | float32 | H100 | `abc1234` | bench, 20 updates |  | **B2** |" in text
+    assert text.index("- **B1** `") < text.index("- **B2** `") < text.index("- **B9** `")
