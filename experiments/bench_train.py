@@ -51,6 +51,9 @@ flags.DEFINE_integer("batch_size", 256, "batch size per seed")
 flags.DEFINE_enum("env", "hopper", list(DIMS), "observation / action widths")
 flags.DEFINE_integer("dataset_size", 100_000, "rows of the random dataset (shared by all seeds)")
 flags.DEFINE_integer("horizon", 1, "anchor-seeking horizon h for +COCOA")
+flags.DEFINE_enum(
+    "anchor_dtype", "float32", ["float32", "bfloat16"], "+COCOA: the anchor-seeking step's networks in this dtype"
+)
 flags.DEFINE_string("task", "hopper-medium-v2", "MOPO / MOBILE: whose per-task settings (rollout length, penalty)")
 flags.DEFINE_integer("rollout_length", None, "MOPO / MOBILE: override the task's model rollout length")
 flags.DEFINE_enum(
@@ -114,6 +117,8 @@ flags.DEFINE_string(
 
 def _config(name: str, cocoa: bool, tiny: bool, horizon: int, compute_dtype: str = "float32"):
     over = {"cocoa": cocoa, "anchor_horizon": horizon}
+    if cocoa:
+        over["anchor_dtype"] = FLAGS.anchor_dtype
     if tiny:
         init = "orthogonal" if name == "iql" else "torch"
         over["net"] = NetConfig(cocoa=cocoa, hidden_dims=(32, 32), tr_hidden_dims=(16,), embedding_dim=2, init=init)
@@ -356,6 +361,7 @@ def _row(name, variant, num_seeds, cocoa, alg, timing, flops_per_update, mem, me
         "unroll": FLAGS.unroll,
         "anchor_mode": FLAGS.anchor_mode if cocoa else None,
         "horizon": FLAGS.horizon if cocoa else None,
+        "anchor_dtype": FLAGS.anchor_dtype if cocoa else None,
         "tiny": FLAGS.tiny,
         "compile_s": timing["compile_s"],
         "precompute_anchors_s": timing["precompute_s"],
@@ -438,7 +444,7 @@ def main(argv):
     print(
         f"device: {dev.platform} {dev.device_kind}  jax {jax.__version__}  env {FLAGS.env} {DIMS[FLAGS.env]}  "
         f"batch {FLAGS.batch_size}  updates {FLAGS.updates}  precision {FLAGS.precision}  dtype {FLAGS.compute_dtype}  "
-        f"anchors {FLAGS.anchor_mode} h={FLAGS.horizon}  tiny={FLAGS.tiny}",
+        f"anchors {FLAGS.anchor_mode} h={FLAGS.horizon} {FLAGS.anchor_dtype}  tiny={FLAGS.tiny}",
         flush=True,
     )
     rows = []
@@ -482,6 +488,7 @@ def _write(rows, dev) -> bool:
                 "dataset_size",
                 "horizon",
                 "anchor_mode",
+                "anchor_dtype",
                 "precision",
                 "compute_dtype",
                 "fused_head",

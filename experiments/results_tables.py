@@ -221,6 +221,7 @@ def _bench_command(flags: dict, source: str, extra: str | None) -> str:
         "dataset_size": 100_000,
         "horizon": 1,
         "anchor_mode": "precomputed",
+        "anchor_dtype": "float32",
         "unroll": 1,
         "repeats": 3,
         "fused_head": False,

@@ -107,6 +107,13 @@ flags.DEFINE_string(
     "on the same data with the same --seed, instead of fitting them again; any algorithm.",
 )
 flags.DEFINE_integer("anchor_horizon", None, "+COCOA anchor-seeking horizon h (default: the paper's).")
+flags.DEFINE_enum(
+    "anchor_dtype",
+    None,
+    ["float32", "bfloat16"],
+    "+COCOA: the anchor-seeking step's networks (seeker, elites) in this dtype (default float32, the reference; "
+    "bfloat16 is faster where the step runs per update, MOBILE+COCOA's penalty).",
+)
 flags.DEFINE_float("expectile", None, "IQL expectile tau (default 0.7, 0.6 with COCOA).")
 flags.DEFINE_float("temperature", None, "IQL beta / CQL temperature.")
 flags.DEFINE_float("cql_weight", None, "CQL alpha (conservative weight).")
@@ -187,6 +194,7 @@ def build_config():
         "actor_lr",
         "critic_lr",
         "anchor_horizon",
+        "anchor_dtype",
         "penalty_coef",
         "rollout_length",
         "rollout_batch_size",

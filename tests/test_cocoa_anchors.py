@@ -269,6 +269,8 @@ def test_anchor_config_errors():
         A.AnchorConfig(horizon=0)
     with pytest.raises(ValueError, match="mode"):
         A.AnchorConfig(mode="nearest")
+    with pytest.raises(ValueError, match="compute_dtype"):
+        A.AnchorConfig(compute_dtype="float16")
     with pytest.raises(ValueError, match="seeker"):
         A.make_anchor_fn(A.AnchorConfig())
 
@@ -287,3 +289,62 @@ def test_plot_anchors_writes_png(tmp_path):
     assert (tmp_path / "a.png").stat().st_size > 1000
     with pytest.raises(ValueError, match="same shape|one shape"):
         plot_anchors(s, s[:3])
+
+
+def test_bfloat16_anchors_run_their_gemms_in_bf16_and_round_only_the_predicted_change(small_models):
+    """The bfloat16 option: every GEMM of the step (seeker and elites) takes bf16 operands; the anchor is
+    float32's up to bf16 rounding of the change the models predict (the state it is added to stays
+    float32), and the elite-mean step with ``dtype`` is the same computation by hand."""
+    from tests.helpers import jaxpr_dots
+
+    fwd, _, seeker, sp = small_models
+    obs = 3.0 * jax.random.normal(jax.random.PRNGKey(11), (64, 3))
+    state = A.CocoaState(sp, fwd)
+    ref_fn = A.make_anchor_fn(A.AnchorConfig(horizon=2), seeker)
+    low_fn = A.make_anchor_fn(A.AnchorConfig(horizon=2, compute_dtype="bfloat16"), seeker)
+    dots = jaxpr_dots(jax.make_jaxpr(low_fn)(state, obs).jaxpr)
+    assert len(dots) == 3 + 3  # the scanned step (once for h = 2): the seeker's 3 layers and the elites' 3
+    for eqn in dots:
+        assert {v.aval.dtype for v in eqn.invars} == {jnp.dtype(jnp.bfloat16)}, eqn
+    for eqn in jaxpr_dots(jax.make_jaxpr(ref_fn)(state, obs).jaxpr):
+        assert {v.aval.dtype for v in eqn.invars} == {jnp.dtype(jnp.float32)}, eqn
+
+    ref, low = jax.jit(ref_fn)(state, obs), jax.jit(low_fn)(state, obs)
+    assert low.dtype == jnp.float32
+    change = np.abs(np.asarray(ref - obs)).max()
+    err = np.abs(np.asarray(low - ref)).max()
+    assert 0 < err < 0.05 * change  # some bf16 rounding, and no more than a few roundings of the change
+    assert np.abs(np.asarray(low - ref)).max() < 1e-2 * np.abs(np.asarray(obs)).max()
+
+    @jax.jit
+    def by_hand(x):
+        cast = lambda t: jax.tree.map(lambda a: a.astype(jnp.bfloat16), t)  # noqa: E731
+        for _ in range(2):
+            a = seeker.apply(cast(sp), x.astype(jnp.bfloat16)).astype(jnp.float32)
+            x, _ = dyn.elite_mean_step(fwd, x, a, dtype=jnp.bfloat16)
+        return x
+
+    np.testing.assert_array_equal(low, by_hand(obs))
+
+    # vmapped over a seed axis, as the trainer runs it (XLA:CPU once miscompiled vmapped bf16 GEMM chains
+    # in the critic ensemble: these values are checked against float32's, not against themselves)
+    two = A.CocoaState(jax.tree.map(lambda x: jnp.stack([x, x]), sp), _two_seeds(fwd))
+    ref2, low2 = (jax.jit(jax.vmap(f, in_axes=(0, None)))(two, obs) for f in (ref_fn, low_fn))
+    for i in range(2):
+        change = np.abs(np.asarray(ref2[i] - obs)).max()
+        assert 0 < np.abs(np.asarray(low2[i] - ref2[i])).max() < 0.05 * change
+
+
+def test_an_algorithm_config_picks_the_anchor_dtype():
+    from cocoa_jax import algos
+
+    with pytest.raises(ValueError, match="anchor_dtype"):
+        algos.make_config("iql", cocoa=True, anchor_dtype="float16")
+    assert algos.make_config("iql", cocoa=True).anchor_dtype == "float32"
+    seeker = AS.SeekerConfig(hidden_dims=(8, 8)).network(2)
+    fwd = dyn.init_model(jax.random.PRNGKey(0), dyn.forward_config(3, 2, hidden=(16,), weight_decays=(0.0, 0.0)))
+    sp = jax.jit(seeker.init)(jax.random.PRNGKey(1), jnp.zeros((1, 3)))
+    obs = jax.random.normal(jax.random.PRNGKey(2), (8, 3))
+    fn = algos.default_anchor_fn(algos.make_config("iql", cocoa=True, anchor_dtype="bfloat16"), 2, seeker=seeker)
+    want = A.make_anchor_fn(A.AnchorConfig(compute_dtype="bfloat16"), seeker)
+    np.testing.assert_array_equal(fn(A.CocoaState(sp, fwd), obs), want(A.CocoaState(sp, fwd), obs))

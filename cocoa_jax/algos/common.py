@@ -73,6 +73,7 @@ class AlgoConfig:
 
     cocoa: bool = False  # False: "alone"; True: "+COCOA" (bilinear networks fed with anchors)
     anchor_horizon: int = 1  # h of the anchor-seeking rollout (paper: 1; CQL+COCOA medium-expert: 3)
+    anchor_dtype: str = "float32"  # its networks' dtype: "float32" (reference) | "bfloat16" (AnchorConfig)
     net: NetConfig | None = None  # None -> networks.network_defaults(algo, cocoa)
     max_action: float = 1.0  # env.action_space.high[0]; 1 for the D4RL Gym tasks
 
@@ -81,6 +82,10 @@ class AlgoConfig:
     def __post_init__(self):
         if self.anchor_horizon < 1:
             raise ValueError(f"{type(self).__name__}.anchor_horizon must be >= 1, got {self.anchor_horizon}")
+        if self.anchor_dtype not in ("float32", "bfloat16"):
+            raise ValueError(
+                f"{type(self).__name__}.anchor_dtype={self.anchor_dtype!r}: expected 'float32' or 'bfloat16'"
+            )
         if self.net is not None and self.net.cocoa != self.cocoa:
             raise ValueError(
                 f"{type(self).__name__}: cocoa={self.cocoa} but net.cocoa={self.net.cocoa}; they must agree"

@@ -108,7 +108,7 @@ def default_anchor_fn(config: AlgoConfig, act_dim: int, seeker=None) -> AnchorFn
     from cocoa_jax.cocoa.anchors import AnchorConfig, make_anchor_fn
 
     seeker = SeekerConfig(max_action=config.max_action).network(act_dim) if seeker is None else seeker
-    return make_anchor_fn(AnchorConfig(horizon=config.anchor_horizon), seeker)
+    return make_anchor_fn(AnchorConfig(horizon=config.anchor_horizon, compute_dtype=config.anchor_dtype), seeker)
 
 
 def make_algorithm(

@@ -47,6 +47,7 @@ Array = jax.Array
 StepFn = Callable[[Any, Array, Array], tuple[Array, Array]]
 MODES = ("rollout", "heuristic")
 HEURISTIC_DELTAS = ("pairwise", "random_pairs")
+COMPUTE_DTYPES = ("float32", "bfloat16")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,10 +57,17 @@ class AnchorConfig:
     num_candidates: int = 30  # heuristic: N candidate anchors (paper N = 30; reference code 500)
     heuristic_deltas: str = "pairwise"  # 'pairwise' (paper: N states, all i≠j) | 'random_pairs' (reference)
     num_delta_pairs: int = 500  # heuristic 'random_pairs': number of random dataset pairs
+    # rollout: the seeker's and the elites' networks in this dtype. "float32" is the reference; "bfloat16"
+    # halves the bytes and doubles the GEMM rate of the step that MOBILE+COCOA's penalty runs on every
+    # sampled next state (the anchor then differs from float32's at bfloat16's rounding of the predicted
+    # change; the state update stays float32).
+    compute_dtype: str = "float32"
 
     def __post_init__(self):
         if self.mode not in MODES:
             raise ValueError(f"AnchorConfig.mode={self.mode!r}: expected one of {MODES}")
+        if self.compute_dtype not in COMPUTE_DTYPES:
+            raise ValueError(f"AnchorConfig.compute_dtype={self.compute_dtype!r}: expected one of {COMPUTE_DTYPES}")
         if self.mode == "rollout" and self.horizon < 1:
             raise ValueError(f"AnchorConfig.horizon must be >= 1 for mode='rollout', got {self.horizon}")
         if self.heuristic_deltas not in HEURISTIC_DELTAS:
@@ -118,16 +126,30 @@ def make_anchor_fn(cfg: AnchorConfig, seeker: Any = None, step_fn: StepFn | None
 
     if seeker is None:
         raise ValueError("make_anchor_fn(mode='rollout') needs the anchor-seeker module (seeker=)")
+    low = None if cfg.compute_dtype == "float32" else jnp.dtype(cfg.compute_dtype)
     if step_fn is None:
-        from cocoa_jax.dynamics import elite_mean_step as step_fn  # lazy: keeps this module importable alone
+        from cocoa_jax.dynamics import elite_mean_step  # lazy: keeps this module importable alone
+
+        step_fn = elite_mean_step if low is None else lambda m, x, a: elite_mean_step(m, x, a, dtype=low)
+    seeker_apply = seeker.apply if low is None else _low_precision_apply(seeker.apply, low)
 
     def rollout_fn(state: CocoaState, obs: Array, key: Array | None = None) -> Array:
         lead = obs.shape[:-1]
         flat = obs.reshape(-1, obs.shape[-1])
-        anc = anchor_rollout(seeker.apply, state.seeker_params, state.model, flat, cfg.horizon, step_fn)
+        anc = anchor_rollout(seeker_apply, state.seeker_params, state.model, flat, cfg.horizon, step_fn)
         return anc.reshape(*lead, obs.shape[-1])
 
     return rollout_fn
+
+
+def _low_precision_apply(apply: Callable, dtype: jnp.dtype) -> Callable:
+    """``apply(params, x)`` run in ``dtype`` (params and input cast), its output back in ``x``'s dtype."""
+
+    def run(params: Any, x: Array) -> Array:
+        low = jax.tree.map(lambda p: p.astype(dtype) if jnp.issubdtype(p.dtype, jnp.floating) else p, params)
+        return apply(low, x.astype(dtype)).astype(x.dtype)
+
+    return run
 
 
 def anchor_pair(

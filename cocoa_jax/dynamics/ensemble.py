@@ -217,12 +217,16 @@ def scale_inputs(model: EnsembleModel, inputs: Array) -> Array:
     return (inputs - model.scaler_mean) / model.scaler_std
 
 
-def predict(model: EnsembleModel, obs: Array, act: Array, members: Array | None = None) -> tuple[Array, Array]:
+def predict(
+    model: EnsembleModel, obs: Array, act: Array, members: Array | None = None, dtype: jnp.dtype | None = None
+) -> tuple[Array, Array]:
     """Per-member Gaussian over the targets. obs [B, obs_dim], act [B, act_dim] -> (mean, logvar) [E, B, out_dim].
 
     Any leading batch shape works: obs [..., obs_dim] gives [E, ..., out_dim].
     Forward model: targets are [s' - s, r]. Reverse model (obs = s'): targets are s - s'.
     ``members``: compute only these members (e.g. ``model.elites``), in that order: [len(members), ...].
+    ``dtype``: run the network in it (e.g. bfloat16: its GEMMs, Swish passes and outputs; the inputs are
+    standardised in float32 first). None: the parameters' float32, the reference.
     """
     _check_step_inputs(model, obs, act)
     lead = obs.shape[:-1]
@@ -232,6 +236,8 @@ def predict(model: EnsembleModel, obs: Array, act: Array, members: Array | None 
         params = params.replace(
             weights=tuple(w[members] for w in params.weights), biases=tuple(b[members] for b in params.biases)
         )
+    if dtype is not None:
+        x, params = x.astype(dtype), jax.tree.map(lambda a: a.astype(dtype), params)
     mean, logvar = apply_network(params, x)
     shape = (mean.shape[0], *lead, model.config.out_dim)
     return mean.reshape(shape), logvar.reshape(shape)
@@ -256,14 +262,18 @@ def _done(termination_fn: TerminationFn | None, next_obs: Array) -> Array:
     return jnp.asarray(termination_fn(next_obs), bool).reshape(next_obs.shape[:-1])
 
 
-def elite_mean_step(model: EnsembleModel, obs: Array, act: Array) -> tuple[Array, Array]:
+def elite_mean_step(
+    model: EnsembleModel, obs: Array, act: Array, dtype: jnp.dtype | None = None
+) -> tuple[Array, Array]:
     """Deterministic step (COCOA anchors): next_obs = obs + mean over elites of the means; reward likewise.
 
     Returns (next_obs [B, obs_dim], reward [B]); reward is zeros for a model without reward. For the reverse
-    model the returned "next_obs" is the previous state s = s' + predicted (s - s').
+    model the returned "next_obs" is the previous state s = s' + predicted (s - s'). ``dtype``: the
+    elites' network in it (``predict``); their mean and the state update stay in ``obs``'s float32, so
+    only the predicted change carries the lower precision.
     """
-    mean, _ = predict(model, obs, act, members=model.elites)  # the elites only: 5 of 7 members' work
-    return _split_outputs(model, obs, mean.mean(axis=0))
+    mean, _ = predict(model, obs, act, members=model.elites, dtype=dtype)  # the elites only: 5 of 7 members' work
+    return _split_outputs(model, obs, mean.astype(obs.dtype).mean(axis=0))
 
 
 def deterministic_step(
