@@ -77,14 +77,15 @@ def measured_overhead(results_dir: str) -> dict[tuple[str, str], tuple[float, in
     background: dict[tuple[str, str], dict[str, float]] = {}
     for path in sorted(Path(results_dir).glob("*/summary.json")):
         s = json.loads(path.read_text())
-        train_s = s.get("timings", {}).get("train_s") or 0.0
+        timings = s.get("timings", {})
+        train_s = timings.get("train_s") or 0.0
         card = s.get("card") or _provenance(path.parent).get("card")  # a single run's card: its provenance.json
         if not s.get("complete") or card in (None, "CPU") or train_s <= 0:
             continue  # a CPU run's evaluation share says nothing of a GPU run's
         variant = s.get("variant") or ("cocoa" if s.get("cocoa") else "alone")
         run = (s.get("lane_group") or {}).get("run") or str(path.parent.resolve())
         ratios.setdefault((s["algo"], variant), {})[run] = s["wall_s"] / train_s
-        if _background(s.get("timings", {})):
+        if _background(timings):
             background.setdefault((s["algo"], variant), {})[run] = s["wall_s"] / train_s
     ratios.update(background)
     return {k: (sum(v.values()) / len(v), len(v)) for k, v in ratios.items()}

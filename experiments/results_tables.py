@@ -283,7 +283,7 @@ class _Speed:
         self.rates: dict[str, float] = {}
         self.commands: dict[str, str] = {}
         self.bench_keys: dict[str, str] = {}
-        self.fixed_keys: set[str] = set()
+        self.auto_keys = 0  # the B numbers given so far to benchmarks without their own "key"
         self.bench_files: dict[str, list[str]] = {}
 
     def authors_row(self, r: dict) -> list[str]:
@@ -340,10 +340,9 @@ class _Speed:
         if group not in self.bench_keys:
             # a row's own "key" keeps a later benchmark's number when it joins an earlier table; the others
             # number themselves in the order they appear
-            auto = sum(1 for g in self.bench_keys if g not in self.fixed_keys)
-            self.bench_keys[group] = r.get("key") or f"B{auto + 1}"
-            if "key" in r:
-                self.fixed_keys.add(group)
+            if "key" not in r:
+                self.auto_keys += 1
+            self.bench_keys[group] = r.get("key") or f"B{self.auto_keys}"
             self.bench_files[group] = []
         key = self.bench_keys[group]
         if f not in self.bench_files[group]:
