@@ -4,9 +4,9 @@ published numbers beside ours, the anchor-seeking ablation and learning curves.
     python -m experiments.paper_table --results=results/ [--out=table.md] [--plots_dir=plots/]
 
 A cell is one (algorithm, variant, task), or one grid point of it (a sweep's ``--grid``): a run directory
-under ``--results`` holding the trainer's ``summary.json`` (and its ``metrics.jsonl`` for the curve). Where
-a task has grid points, Table 1 shows the cell run with the defaults if there is one, else the grid point
-with the best score, marked, and a grid table lists every point. The score is the trainer's: per seed, the mean
+under ``--results`` holding the trainer's ``summary.json`` (and its ``metrics.jsonl`` or ``metrics.jsonl.gz``
+for the curve). Where a task has grid points, Table 1 shows the cell run with the defaults if there is one,
+else the grid point with the best score, marked, and a grid table lists every point. The score is the trainer's: per seed, the mean
 of the last ``last_k`` epochs' evaluations; a cell is mean ± std over its seeds. The confidence interval of
 +COCOA − alone resamples the seeds of each arm with replacement (percentile bootstrap); the paper gives
 none. Published numbers come from :mod:`experiments.published_scores`, marked by source.
@@ -18,6 +18,7 @@ import argparse
 import dataclasses
 import glob
 import json
+import os
 import statistics
 import sys
 from pathlib import Path
@@ -26,10 +27,11 @@ from typing import Any
 import numpy as np
 
 from experiments import published_scores as pub
-from experiments.results_tables import table_lines
+from experiments.results_tables import read_jsonl_text, table_lines
 
 NAMES = {"bc": "BC", "cql": "CQL", "iql": "IQL", "mopo": "MOPO", "mobile": "MOBILE"}
 VARIANTS = ("alone", "cocoa", "cocoa_heuristic")  # cocoa_heuristic: +COCOA with heuristic anchors (Table 2)
+ARM_LABELS = {"alone": "alone", "cocoa": "+COCOA", "cocoa_heuristic": "w/o A.S."}
 REQUIRED = ("algo", "task", "last_k_score_per_seed")
 
 
@@ -136,9 +138,11 @@ def _overrides(cell: dict, rel: str) -> tuple[tuple[str, Any], ...]:
 
 
 def _curve(path: Path):
+    """The learning curve of ``metrics.jsonl`` or, if only that is there, ``metrics.jsonl.gz``; None if neither."""
+    path = path if path.is_file() else path.with_name(path.name + ".gz")
     if not path.is_file():
         return None
-    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    rows = [json.loads(line) for line in read_jsonl_text(path).splitlines() if line.strip()]
     rows = [r for r in rows if r.get("score") is not None]
     if not rows:
         return None
@@ -384,8 +388,36 @@ def cells_list(found: list[Cell]) -> list[str]:
     return table_lines(header, rows)
 
 
+def _curve_arms(cells: dict) -> dict[tuple[str, str], list]:
+    """(algorithm, task) -> its arms with a learning curve, [(variant, cell)], where alone and another arm have one."""
+    out = {}
+    for algo, task in sorted({(a, t) for a, _, t in cells}):
+        arms = [(v, cells.get((algo, v, task))) for v in VARIANTS]
+        arms = [(v, c) for v, c in arms if c is not None and c.curve is not None]
+        if len(arms) > 1 and arms[0][0] == "alone":
+            out[(algo, task)] = arms
+    return out
+
+
+def curve_figure_name(algo: str, task: str) -> str:
+    return f"{algo}_{task}.png"
+
+
+def curves_list(cells: dict, plots_link: str | None) -> list[str]:
+    """The learning-curve figures, one per task with alone and +COCOA curves; linked under ``plots_link``."""
+    pairs = _curve_arms(cells)
+    if not pairs:
+        return ["No task has curves of both alone and +COCOA yet."]
+    lines = []
+    for algo, task in pairs:
+        name = f"{NAMES[algo]}, {task}"
+        link = f"[{name}]({plots_link}/{curve_figure_name(algo, task)})" if plots_link else name
+        lines.append(f"- {link}: " + ", ".join(ARM_LABELS[v] for v, _ in pairs[(algo, task)]))
+    return lines
+
+
 def plot_curves(cells: dict, out_dir: Path) -> list[Path]:
-    """One figure per (algorithm, task) with curves for both arms: mean ± std over seeds per evaluation."""
+    """One figure per task with alone and +COCOA curves: mean ± std over seeds per evaluation, an arm each."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -393,30 +425,27 @@ def plot_curves(cells: dict, out_dir: Path) -> list[Path]:
 
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
-    for algo, task in sorted({(a, t) for a, _, t in cells}):
-        arms = [(v, cells.get((algo, v, task))) for v in VARIANTS]
-        arms = [(v, c) for v, c in arms if c is not None and c.curve is not None]
-        if not arms:
-            continue
+    for (algo, task), arms in _curve_arms(cells).items():
         fig, ax = plt.subplots(figsize=(5, 3.2))
         for v, c in arms:
             assert c.curve is not None  # filtered above
             epochs, scores = np.asarray(c.curve[0]), np.asarray(c.curve[1])
             mean, std = scores.mean(1), scores.std(1)
-            ax.plot(epochs, mean, label={"alone": "alone", "cocoa": "+COCOA", "cocoa_heuristic": "w/o A.S."}[v])
+            ax.plot(epochs, mean, label=ARM_LABELS[v])
             ax.fill_between(epochs, mean - std, mean + std, alpha=0.25)
         ax.set(title=f"{NAMES[algo]}, {task}", xlabel="epoch", ylabel="normalised score")
         ax.legend()
         fig.tight_layout()
-        path = out_dir / f"{algo}_{task}.png"
-        fig.savefig(path, dpi=100)
+        path = out_dir / curve_figure_name(algo, task)
+        fig.savefig(path, dpi=100, metadata={"Software": None})  # no version stamp: the same bytes on a rerun
         plt.close(fig)
         written.append(path)
     return written
 
 
-def render(cells: dict, n_boot: int = 10_000, found: list[Cell] | None = None) -> str:
-    """The markdown page: Table 1's ``cells`` and, from ``found`` (default: those cells), the grid points."""
+def render(cells: dict, n_boot: int = 10_000, found: list[Cell] | None = None, plots_link: str | None = None) -> str:
+    """The markdown page: Table 1's ``cells`` and, from ``found`` (default: those cells), the grid points;
+    the learning-curve figures linked under ``plots_link`` (relative to the page), if given."""
     found = list(cells.values()) if found is None else found
     lines = [
         "# COCOA's Table 1, reproduced",
@@ -443,6 +472,12 @@ def render(cells: dict, n_boot: int = 10_000, found: list[Cell] | None = None) -
         "",
         *ablation_table(cells),
         "",
+        "## Learning curves",
+        "",
+        "Mean ± std over seeds of each learning-curve evaluation, per task where alone and +COCOA both have one.",
+        "",
+        *curves_list(cells, plots_link),
+        "",
         "## Grid points",
         "",
         *grid_table(found),
@@ -462,7 +497,11 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description="COCOA's Table 1 from a directory of runs.")
     p.add_argument("--results", required=True, help="directory of cells (run directories with summary.json)")
     p.add_argument("--out", default=None, help="write the markdown here (default: print it)")
-    p.add_argument("--plots_dir", default=None, help="also write one learning-curve PNG per (algorithm, task)")
+    p.add_argument(
+        "--plots_dir",
+        default=None,
+        help="also write a learning-curve PNG per task with alone and +COCOA curves, linked from the page",
+    )
     p.add_argument("--n_boot", type=int, default=10_000, help="bootstrap replicates")
     args = p.parse_args(argv)
     try:
@@ -471,7 +510,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"paper_table: {e}", file=sys.stderr)
         return 1
     cells = table_cells(found)
-    text = render(cells, args.n_boot, found)
+    plots_link = None
+    if args.plots_dir and args.out:  # the figures linked relative to the page
+        plots_link = Path(os.path.relpath(Path(args.plots_dir).resolve(), Path(args.out).resolve().parent)).as_posix()
+    text = render(cells, args.n_boot, found, plots_link)
     if args.out:
         Path(args.out).write_text(text)
         print(f"wrote {args.out} ({len(found)} cells)")

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import difflib
+import gzip
 import json
 import statistics
 import sys
@@ -41,6 +42,11 @@ class ResultsError(ValueError):
     """A manifest row points at a file, key or row that is not there."""
 
 
+def read_jsonl_text(path: Path) -> str:
+    """The text of a JSONL log, gzip-compressed (``.gz``: how finished runs are kept in the repository) or not."""
+    return gzip.decompress(path.read_bytes()).decode() if path.suffix == ".gz" else path.read_text()
+
+
 class Sources:
     """The JSON files under one benchmarks directory, read once each."""
 
@@ -53,9 +59,9 @@ class Sources:
             path = self.dir / rel
             if not path.is_file():
                 raise ResultsError(f"{path}: file not found (named in the manifest)")
-            text = path.read_text()
+            text = read_jsonl_text(path) if rel.endswith(".jsonl.gz") else path.read_text()
             try:
-                if rel.endswith(".jsonl"):
+                if rel.endswith((".jsonl", ".jsonl.gz")):
                     self._docs[rel] = [json.loads(line) for line in text.splitlines() if line.strip()]
                 else:
                     self._docs[rel] = json.loads(text)
@@ -251,7 +257,7 @@ def _script_item(key: str, command: str, files: list[str]) -> str:
         numbers = f"{folders.pop()}/{{{stems}}}.json"
     else:
         numbers = ", ".join(files)
-    how = "each row one `experiments.bench_train` process, flags in the script"
+    how = "each row one `experiments.bench_train` process, its flags in its JSON's `meta.flags`"
     return f"- **{key}** `{command}`: {how}. Numbers: `{numbers}`."
 
 
@@ -284,6 +290,8 @@ class _Speed:
         self.commands: dict[str, str] = {}
         self.bench_keys: dict[str, str] = {}
         self.auto_keys = 0  # the B numbers given so far to benchmarks without their own "key"
+        # numbers rows keep as their own: a keyless benchmark after them skips these, not shares one
+        self.own_keys = {r["key"] for t in self.sec["tables"] for r in t["rows"] if "key" in r}
         self.bench_files: dict[str, list[str]] = {}
 
     def authors_row(self, r: dict) -> list[str]:
@@ -342,6 +350,8 @@ class _Speed:
             # number themselves in the order they appear
             if "key" not in r:
                 self.auto_keys += 1
+                while f"B{self.auto_keys}" in self.own_keys:  # taken by a row that keeps its own
+                    self.auto_keys += 1
             self.bench_keys[group] = r.get("key") or f"B{self.auto_keys}"
             self.bench_files[group] = []
         key = self.bench_keys[group]

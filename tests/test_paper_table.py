@@ -117,16 +117,31 @@ def test_cells_list_names_each_cells_command_commit_and_card(tmp_path):
         pt.read_cells(root)
 
 
+def test_a_compressed_curve_reads_as_the_plain_one(tmp_path):
+    """A committed run keeps ``metrics.jsonl.gz``: its curve is the one the plain file gives."""
+    import gzip
+
+    curve = [(10, [1.0, 2.0]), (20, [3.0, 5.0])]
+    _cell(tmp_path / "p", "a", "iql", False, "hopper-medium-v2", [60.0, 62.0], curve=curve)
+    packed = _cell(tmp_path / "z", "a", "iql", False, "hopper-medium-v2", [60.0, 62.0], curve=curve)
+    text = (packed / "metrics.jsonl").read_bytes()
+    (packed / "metrics.jsonl.gz").write_bytes(gzip.compress(text))
+    (packed / "metrics.jsonl").unlink()
+    read = [pt.load_cells(tmp_path / d)[("iql", "alone", "hopper-medium")].curve for d in ("p", "z")]
+    assert read[0] == read[1] == ((10, 20), ((1.0, 2.0), (3.0, 5.0)))
+
+
 def test_tables_from_cells(tmp_path):
     root = tmp_path / "results"
     _cell(root, "iql", "iql", False, "hopper-medium-v2", [64.0, 66.0], curve=[(10, [50.0, 52.0]), (20, [64.0, 66.0])])
     _cell(root, "iqlc", "iql", True, "hopper-medium-v2", [69.0, 71.0], curve=[(10, [55.0, 57.0]), (20, [69.0, 71.0])])
     _cell(root, "cql", "cql", False, "walker2d-medium-expert-v2", [100.0, 102.0])
+    _cell(root, "bc", "bc", False, "hopper-medium-v2", [50.0, 52.0], curve=[(10, [50.0, 52.0])])
     out = tmp_path / "table.md"
     assert pt.main([f"--results={root}", f"--out={out}", f"--plots_dir={tmp_path / 'plots'}", "--n_boot=2000"]) == 0
     text = out.read_text()
     # Table 1's layout: ours, the paper's value in brackets; average and improved counts over the same tasks
-    assert "| hopper-medium | — (54.1) | — (61.9) | — (66.0) | 65.0 ± 1.0 (66.3) | 70.0 ± 1.0 (65.5) |" in text
+    assert "| hopper-medium | 51.0 ± 1.0 (54.1) | — (61.9) | — (66.0) | 65.0 ± 1.0 (66.3) | 70.0 ± 1.0 (65.5) |" in text
     assert "101.0 ± 1.0 (109.1)" in text
     assert "65.0 (66.3), 1 task" in text
     assert "1 / 0 of 1" in text  # ours improves hopper-medium, the paper's IQL+COCOA does not
@@ -137,7 +152,9 @@ def test_tables_from_cells(tmp_path):
     assert "| IQL | hopper-medium | 65.0 ± 1.0 | 66.3 | 65.7 ± 8.1 | 67.53 ± 3.78 |" in text
     assert "| walker2d-medium-expert | 101.0 ± 1.0 (109.1) | — (86.8) | — (109.4) |" in text  # ablation
     assert (tmp_path / "plots" / "iql_hopper-medium.png").stat().st_size > 0
+    assert "- [IQL, hopper-medium](plots/iql_hopper-medium.png): alone, +COCOA" in text  # relative to the page
     assert not (tmp_path / "plots" / "cql_walker2d-medium-expert.png").exists()  # no curve, no plot
+    assert not (tmp_path / "plots" / "bc_hopper-medium.png").exists()  # one arm only, no plot
     assert pt.main([f"--results={tmp_path / 'nothing'}"]) == 1
 
 
@@ -178,7 +195,11 @@ def test_the_committed_table_is_the_committed_cells(tmp_path):
     """docs/table1.md is what the documented command writes from the runs linked under benchmarks/table1."""
     root = pathlib.Path(__file__).resolve().parents[1]
     assert pt.read_cells(root / "benchmarks" / "table1"), "benchmarks/table1 links no run"
-    assert pt.main([f"--results={root / 'benchmarks' / 'table1'}", f"--out={tmp_path / 'table1.md'}"]) == 0
-    assert (root / "docs" / "table1.md").read_text() == (tmp_path / "table1.md").read_text(), (
-        "run `python -m experiments.paper_table --results=benchmarks/table1 --out=docs/table1.md`"
+    args = [f"--results={root / 'benchmarks' / 'table1'}", f"--out={tmp_path / 'table1.md'}"]
+    assert pt.main([*args, f"--plots_dir={tmp_path / 'curves'}"]) == 0
+    command = (
+        "python -m experiments.paper_table --results=benchmarks/table1 --out=docs/table1.md --plots_dir=docs/curves"
     )
+    assert (root / "docs" / "table1.md").read_text() == (tmp_path / "table1.md").read_text(), f"run `{command}`"
+    figures = sorted(p.name for p in (tmp_path / "curves").glob("*.png"))
+    assert figures == sorted(p.name for p in (root / "docs" / "curves").glob("*.png")), f"run `{command}`"

@@ -90,7 +90,7 @@ def test_committed_results_name_no_machine_path():
     """The JSON a table cites records files by name (relative to its run), not where a machine kept them."""
     bad = ("/work/", "/root/", "/tmp/", "/home/")
     for path in sorted(rt.MANIFEST.parent.rglob("*.json*")):
-        text = path.read_text()
+        text = rt.read_jsonl_text(path)
         assert not [b for b in bad if b in text], path.relative_to(rt.MANIFEST.parent)
 
 
@@ -266,3 +266,28 @@ def test_a_row_with_its_own_key_keeps_it_and_the_others_keep_theirs(tmp_path):
     assert "| 200 | 200 | float32 | H100 | `abc1234` | bench, 20 updates |  | **B9** |" in text
     assert "| 300 | 300 | float32 | H100 | `abc1234` | bench, 20 updates |  | **B2** |" in text
     assert text.index("- **B1** `") < text.index("- **B2** `") < text.index("- **B9** `")
+
+
+def test_a_keyless_benchmark_skips_a_number_another_row_keeps(tmp_path):
+    """A row that keeps its own B2 sits in a later table; the keyless rows number B1, B3: none shares B2."""
+    sel = {"algo": "iql", "variant": "alone", "seeds": 1}
+    flags = {"algos": ["iql"], "variants": ["alone"], "seeds": ["1"], "updates": 20, "precision": "float32"}
+    for name, rate in (("a", 100.0), ("b", 300.0), ("kept", 200.0)):
+        row = dict(sel, updates=20, precision="float32", compute_dtype="float32")
+        row.update(updates_per_s_per_seed=rate, updates_per_s_total=rate)
+        meta = {"device": "gpu NVIDIA H100 80GB HBM3", "flags": flags}
+        _write(tmp_path / "d" / f"{name}.json", {"meta": meta, "rows": [row]})
+    manifest = _manifest(
+        [_run(tmp_path, best=(1.0, 0.0))],
+        [
+            {"id": "a", "source": "d/a.json", "row": sel, "commit": "abc1234"},
+            {"id": "b", "source": "d/b.json", "row": sel, "commit": "abc1234"},
+        ],
+    )
+    kept = {"id": "k", "source": "d/kept.json", "row": sel, "commit": "abc1234", "key": "B2"}
+    manifest["speed"]["tables"].append({"title": "Later", "rows": [kept]})
+    text = rt.render(manifest, tmp_path)
+    assert "| 100 | 100 | float32 | H100 | `abc1234` | bench, 20 updates |  | **B1** |" in text
+    assert "| 300 | 300 | float32 | H100 | `abc1234` | bench, 20 updates |  | **B3** |" in text
+    assert "| 200 | 200 | float32 | H100 | `abc1234` | bench, 20 updates |  | **B2** |" in text
+    assert text.count("- **B2** `") == 1 and "--out=kept.json" in text.split("- **B2** `")[1].split("\n")[0]
