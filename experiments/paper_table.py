@@ -6,10 +6,12 @@ published numbers beside ours, the anchor-seeking ablation and learning curves.
 A cell is one (algorithm, variant, task), or one grid point of it (a sweep's ``--grid``): a run directory
 under ``--results`` holding the trainer's ``summary.json`` (and its ``metrics.jsonl`` or ``metrics.jsonl.gz``
 for the curve). Where a task has grid points, Table 1 shows the cell run with the defaults if there is one,
-else the grid point with the best score, marked, and a grid table lists every point. The score is the trainer's: per seed, the mean
-of the last ``last_k`` epochs' evaluations; a cell is mean ± std over its seeds. The confidence interval of
-+COCOA − alone resamples the seeds of each arm with replacement (percentile bootstrap); the paper gives
-none. Published numbers come from :mod:`experiments.published_scores`, marked by source.
+else the grid point with the best score, marked, and a grid table lists every point. The score is the
+trainer's: per seed, the mean of the last ``last_k`` epochs' evaluations; a cell is mean ± std over its
+seeds. The confidence interval of +COCOA − alone resamples the seeds of each arm with replacement
+(percentile bootstrap); the paper gives none. Published numbers come from
+:mod:`experiments.published_scores`, marked by source. ``--plots_dir`` writes a learning-curve figure per
+task with alone and +COCOA curves, linked from the page.
 """
 
 from __future__ import annotations

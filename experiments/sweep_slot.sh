@@ -11,7 +11,8 @@
 #    --stage) and finished cells from runs_carry/results.tgz, when this machine lacks them.
 # 3. Runs the sweep in runs/study with --time_budget_s, env by env, until SECONDS after its start minus
 #    MARGIN (default 60 s; SWEEP_BUDGET=S gives each env's sweep S seconds instead, e.g. 0: one epoch, then
-#    a resumable stop); a stopped group resumes from its checkpoint on the next call.
+#    a resumable stop); a stopped group resumes from its checkpoint on the next call. A sweep still running
+#    PACK seconds (default 20) before the slot's end is killed, and what it saved ships as below.
 # 4. Ships $OUT/results.tgz (every finished cell: summary, curve), $OUT/logs.tgz and, for each unfinished group, its run
 #    with only the newest step checkpoint as 15 MiB pieces NAME.tgz.partNN. An IQL group of 3 hopper cells
 #    × 4 seeds packs to ~42 MiB: with the working tree and the wheels that is more than one 64 MiB call
@@ -21,6 +22,7 @@ SECONDS_TOTAL=$1; shift
 T0=$(date +%s)
 OUT=${OUT:?set OUT to the folder to ship back}
 MARGIN=${MARGIN:-60}
+PACK=${PACK:-20}  # seconds kept after a killed sweep to pack and ship
 STAGE=/tmp/runs_carry
 LOGS=$OUT/logs  # one logs.tgz at the end: a call ships back only a few files
 mkdir -p runs/ds runs/study "$LOGS"
@@ -70,9 +72,16 @@ while read -r env kinds tasks; do
   if [ -n "${SWEEP_BUDGET:-}" ]; then LEFT=$SWEEP_BUDGET; elif [ $LEFT -lt 60 ]; then break; fi
   echo "sweep_slot: $env's cells, budget $LEFT s"
   ARGS=(); for a in "$@"; do [[ $a == --tasks=* ]] || ARGS+=("$a"); done
-  python3 -m experiments.sweep "${ARGS[@]}" --tasks=$tasks --workdir=runs/study --time_budget_s=$LEFT \
-    > "$LOGS/sweep_$env.txt" 2>&1
+  # The budget stops a sweep at an epoch boundary; the hard limit is for one that overruns it (a first epoch,
+  # which compiles, after a fit that used the budget up), so that the slot still ships what was saved.
+  HARD=$(( SECONDS_TOTAL - ($(date +%s) - T0) - PACK ))
+  timeout --signal=TERM $HARD python3 -m experiments.sweep "${ARGS[@]}" --tasks=$tasks --workdir=runs/study \
+    --time_budget_s=$LEFT > "$LOGS/sweep_$env.txt" 2>&1
+  rc=$?
   grep -E "^(done now|stopped|  left)" "$LOGS/sweep_$env.txt"
+  if [ $rc -eq 124 ]; then
+    echo "sweep_slot: $env's sweep killed at the hard limit of $HARD s; shipping what it saved"; break
+  fi
 done <<< "$PLAN"
 kill $(jobs -p) 2>/dev/null  # a generation still running: make_datasets writes atomically, the next slot redoes it
 [ -d runs/study/results ] && tar czf "$OUT/results.tgz" -C runs/study results

@@ -1,6 +1,6 @@
 """experiments/sweep_slot.sh, the shell of a study's time-limited slots: a group stopped by the budget ships
 as pieces, resumes on a fresh machine to the result of an uninterrupted slot, and a finished cell restored
-from results.tgz is skipped."""
+from results.tgz is skipped; a sweep that overruns the slot is killed, and what it saved ships all the same."""
 
 import json
 import os
@@ -20,15 +20,17 @@ FLAGS = (
 ).split()
 
 
-def _slot(machine: pathlib.Path, out: pathlib.Path, carry: pathlib.Path | None = None, **env) -> str:
-    """One slot on a fresh 'machine' (an empty folder), with ``carry``'s files as its runs_carry."""
+def _slot(
+    machine: pathlib.Path, out: pathlib.Path, carry: pathlib.Path | None = None, seconds: int = 300, **env
+) -> str:
+    """One slot of ``seconds`` on a fresh 'machine' (an empty folder), with ``carry``'s files as its runs_carry."""
     machine.mkdir()
     if carry is not None:
         shutil.copytree(carry, machine / "runs_carry")
     path = f"{pathlib.Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"  # python3: this interpreter
     full_env = {**os.environ, "PATH": path, "PYTHONPATH": str(REPO), "OUT": str(out), "MARGIN": "5", **env}
     proc = subprocess.run(
-        ["bash", str(REPO / "experiments" / "sweep_slot.sh"), "300", *FLAGS],
+        ["bash", str(REPO / "experiments" / "sweep_slot.sh"), str(seconds), *FLAGS],
         cwd=machine,
         env=full_env,
         capture_output=True,
@@ -66,3 +68,21 @@ def test_a_slot_stopped_by_its_budget_resumes_elsewhere_to_the_uninterrupted_res
     out = _slot(tmp_path / "d", tmp_path / "out_d", carry=tmp_path / "out_b")
     assert "done now: 0, done before: 1, left: 0" in out
     assert not (tmp_path / "d" / "runs" / "study" / "runs").exists()  # nothing trained
+
+
+@pytest.mark.slow
+def test_a_sweep_overrunning_the_slot_is_killed_and_what_it_saved_ships(tmp_path):
+    """The sweep's own budget is past the slot's end (SWEEP_BUDGET), as when a fit leaves no room for a first
+    epoch: the slot kills it PACK s before its end, still ships the group's pieces, and the next slot resumes
+    from them to the uninterrupted result. The slot: ~13 s of data generation, then ~20 s of training."""
+    out = _slot(tmp_path / "a", tmp_path / "out_a", seconds=26, SWEEP_BUDGET="1000", PACK="3")
+    assert "sweep killed at the hard limit" in out
+    shipped = sorted(p.name for p in (tmp_path / "out_a").iterdir())
+    assert shipped == [f"{CELL}.tgz.part00", "logs.tgz"], shipped  # saved epochs, no finished cell
+
+    out = _slot(tmp_path / "b", tmp_path / "out_b", carry=tmp_path / "out_a")
+    assert f"restored {CELL}" in out and "done now: 1, done before: 0, left: 0" in out
+    _slot(tmp_path / "c", tmp_path / "out_c")
+    (resumed, resumed_rows), (straight, straight_rows) = _result(tmp_path / "b"), _result(tmp_path / "c")
+    assert resumed_rows == straight_rows
+    assert resumed["last_k_score_per_seed"] == straight["last_k_score_per_seed"]
