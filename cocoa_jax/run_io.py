@@ -47,18 +47,34 @@ def config_diff(previous: dict, current: dict, ignore: tuple[str, ...] = ()) -> 
 class CheckpointStore:
     """Numbered training checkpoints (pytree + JSON metadata) and named one-off ones (e.g. models)."""
 
-    def __init__(self, directory: str | os.PathLike, max_to_keep: int = 2):
+    def __init__(self, directory: str | os.PathLike, max_to_keep: int = 2, asynchronous: bool = False):
+        """``asynchronous``: ``save`` returns once the tree is copied to host memory and writes it in the
+        background (one save at a time); ``wait`` until it is on disk. A step appears on disk only when
+        complete either way, so a run killed mid-write resumes from the step before."""
         self.directory = pathlib.Path(directory).expanduser().absolute()
-        # Synchronous saves: the next epoch donates the state buffers being written.
-        options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True, enable_async_checkpointing=False)
+        self.asynchronous = asynchronous
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=max_to_keep, create=True, enable_async_checkpointing=asynchronous
+        )
         self._manager = ocp.CheckpointManager(self.directory / "steps", options=options)
 
     def save(self, step: int, tree: Any, meta: dict) -> None:
+        tree = _drop_empty(tree)
+        if self.asynchronous:
+            import jax
+
+            self._manager.wait_until_finished()  # the save before this one
+            # copies: the next epoch donates the device buffers the background write would read, and the
+            # caller goes on changing the lists and dicts of its meta
+            tree, meta = jax.device_get(tree), json.loads(json.dumps(meta))
         self._manager.save(
-            step,
-            args=ocp.args.Composite(tree=ocp.args.StandardSave(_drop_empty(tree)), meta=ocp.args.JsonSave(meta)),
-            force=True,
+            step, args=ocp.args.Composite(tree=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)), force=True
         )
+        if not self.asynchronous:
+            self._manager.wait_until_finished()
+
+    def wait(self) -> None:
+        """Until the last save is on disk (a no-op for synchronous saves)."""
         self._manager.wait_until_finished()
 
     def latest_step(self) -> int | None:

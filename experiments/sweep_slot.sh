@@ -13,8 +13,9 @@
 #    MARGIN (default 60 s; SWEEP_BUDGET=S gives each env's sweep S seconds instead, e.g. 0: one epoch, then
 #    a resumable stop); a stopped group resumes from its checkpoint on the next call. A sweep still running
 #    PACK seconds (default 20) before the slot's end is killed, and what it saved ships as below.
-# 4. Ships $OUT/results.tgz (every finished cell: summary, curve), $OUT/logs.tgz and, for each unfinished group, its run
-#    with only the newest step checkpoint as 15 MiB pieces NAME.tgz.partNN. An IQL group of 3 hopper cells
+# 4. Ships $OUT/results.tgz (every finished cell: summary, curve), $OUT/logs.tgz and, for each group without
+#    results (unfinished, or killed before the sweep wrote them), its run with only the newest step checkpoint
+#    as 15 MiB pieces NAME.tgz.partNN. An IQL group of 3 hopper cells
 #    × 4 seeds packs to ~42 MiB: with the working tree and the wheels that is more than one 64 MiB call
 #    carries, so stage some pieces in a first call (`bash experiments/run_leg.sh --stage`).
 set -u
@@ -75,6 +76,7 @@ while read -r env kinds tasks; do
   # The budget stops a sweep at an epoch boundary; the hard limit is for one that overruns it (a first epoch,
   # which compiles, after a fit that used the budget up), so that the slot still ships what was saved.
   HARD=$(( SECONDS_TOTAL - ($(date +%s) - T0) - PACK ))
+  [ $HARD -ge 5 ] || { echo "sweep_slot: no time left for $env's cells"; break; }  # (timeout 0: no limit)
   timeout --signal=TERM $HARD python3 -m experiments.sweep "${ARGS[@]}" --tasks=$tasks --workdir=runs/study \
     --time_budget_s=$LEFT > "$LOGS/sweep_$env.txt" 2>&1
   rc=$?
@@ -87,7 +89,9 @@ kill $(jobs -p) 2>/dev/null  # a generation still running: make_datasets writes 
 [ -d runs/study/results ] && tar czf "$OUT/results.tgz" -C runs/study results
 for d in runs/study/runs/*/; do
   name=$(basename $d)
-  [ -f $d/summary.json ] || [ ! -d $d/checkpoints/steps ] && continue
+  [ -d $d/checkpoints/steps ] || continue
+  # a finished run stays once the sweep has written its cells' results; one killed before that ships too
+  [ -f $d/summary.json ] && grep -qs "\"run\": \"runs/$name\"" runs/study/results/*/summary.json && continue
   STEPS=$(ls $d/checkpoints/steps | grep -E '^[0-9]+$' | sort -n); LAST=$(echo "$STEPS" | tail -1)
   [ -z "$LAST" ] && continue
   EXCLUDE=(); for s in $STEPS; do [ $s != $LAST ] && EXCLUDE+=(--exclude=$name/checkpoints/steps/$s); done

@@ -21,12 +21,23 @@ FLAGS = (
 
 
 def _slot(
-    machine: pathlib.Path, out: pathlib.Path, carry: pathlib.Path | None = None, seconds: int = 300, **env
+    machine: pathlib.Path,
+    out: pathlib.Path,
+    carry: pathlib.Path | None = None,
+    seconds: int = 300,
+    data_from: pathlib.Path | None = None,
+    runs_from: pathlib.Path | None = None,
+    **env,
 ) -> str:
-    """One slot of ``seconds`` on a fresh 'machine' (an empty folder), with ``carry``'s files as its runs_carry."""
+    """One slot of ``seconds`` on a fresh 'machine' (an empty folder), with ``carry``'s files as its runs_carry
+    (and ``data_from``'s generated files, so that it starts on the cells at once; ``runs_from``'s runs)."""
     machine.mkdir()
     if carry is not None:
         shutil.copytree(carry, machine / "runs_carry")
+    if data_from is not None:
+        shutil.copytree(data_from / "runs" / "ds", machine / "runs" / "ds")
+    if runs_from is not None:  # its run directories, without the results the sweep wrote from them
+        shutil.copytree(runs_from / "runs" / "study" / "runs", machine / "runs" / "study" / "runs")
     path = f"{pathlib.Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"  # python3: this interpreter
     full_env = {**os.environ, "PATH": path, "PYTHONPATH": str(REPO), "OUT": str(out), "MARGIN": "5", **env}
     proc = subprocess.run(
@@ -72,17 +83,37 @@ def test_a_slot_stopped_by_its_budget_resumes_elsewhere_to_the_uninterrupted_res
 
 @pytest.mark.slow
 def test_a_sweep_overrunning_the_slot_is_killed_and_what_it_saved_ships(tmp_path):
-    """The sweep's own budget is past the slot's end (SWEEP_BUDGET), as when a fit leaves no room for a first
-    epoch: the slot kills it PACK s before its end, still ships the group's pieces, and the next slot resumes
-    from them to the uninterrupted result. The slot: ~13 s of data generation, then ~20 s of training."""
-    out = _slot(tmp_path / "a", tmp_path / "out_a", seconds=26, SWEEP_BUDGET="1000", PACK="3")
-    assert "sweep killed at the hard limit" in out
-    shipped = sorted(p.name for p in (tmp_path / "out_a").iterdir())
-    assert shipped == [f"{CELL}.tgz.part00", "logs.tgz"], shipped  # saved epochs, no finished cell
+    """A slot whose sweep would run past its end (its own budget, SWEEP_BUDGET, is longer, as when a fit leaves
+    no room for a first epoch) kills it PACK s before the end and still ships the group, here as restored from
+    an earlier slot's pieces; a third slot resumes from them to the uninterrupted result."""
+    _slot(tmp_path / "a", tmp_path / "out_a", SWEEP_BUDGET="2")  # a saved group: pieces
+    # the data already there: the sweep starts at once, and ~6 s do not reach the end of its 400 epochs
+    out = _slot(
+        tmp_path / "b",
+        tmp_path / "out_b",
+        carry=tmp_path / "out_a",
+        seconds=10,
+        data_from=tmp_path / "a",
+        SWEEP_BUDGET="1000",
+        PACK="3",
+    )
+    assert f"restored {CELL}" in out and "sweep killed at the hard limit" in out
+    shipped = sorted(p.name for p in (tmp_path / "out_b").iterdir())
+    assert shipped == [f"{CELL}.tgz.part00", "logs.tgz"], shipped  # the group, no finished cell
 
-    out = _slot(tmp_path / "b", tmp_path / "out_b", carry=tmp_path / "out_a")
+    out = _slot(tmp_path / "c", tmp_path / "out_c", carry=tmp_path / "out_b")
     assert f"restored {CELL}" in out and "done now: 1, done before: 0, left: 0" in out
-    _slot(tmp_path / "c", tmp_path / "out_c")
-    (resumed, resumed_rows), (straight, straight_rows) = _result(tmp_path / "b"), _result(tmp_path / "c")
+    _slot(tmp_path / "d", tmp_path / "out_d")
+    (resumed, resumed_rows), (straight, straight_rows) = _result(tmp_path / "c"), _result(tmp_path / "d")
     assert resumed_rows == straight_rows
     assert resumed["last_k_score_per_seed"] == straight["last_k_score_per_seed"]
+
+    # A run that finished but was killed before the sweep wrote its result ships too, and gives that result.
+    out = _slot(tmp_path / "e", tmp_path / "out_e", seconds=1, runs_from=tmp_path / "d", data_from=tmp_path / "d")
+    assert "cells, budget" not in out  # no time for the sweep: the slot only packs
+    assert sorted(p.name for p in (tmp_path / "out_e").iterdir()) == [f"{CELL}.tgz.part00", "logs.tgz"]
+    out = _slot(tmp_path / "f", tmp_path / "out_f", carry=tmp_path / "out_e", data_from=tmp_path / "d")
+    assert f"restored {CELL}" in out and "done now: 1, done before: 0, left: 0" in out
+    finished, finished_rows = _result(tmp_path / "f")
+    assert finished_rows == straight_rows
+    assert finished["last_k_score_per_seed"] == straight["last_k_score_per_seed"]

@@ -81,8 +81,8 @@ def test_kill_and_resume_equals_straight_run(hopper_file, tmp_path):
     assert resumed["calls"] == meta["cost"]["calls"] == 2 and meta["cost"]["train_epochs"] == 2
     total, this_call = resumed["timings"], resumed["timings_this_call"]
     assert total["compile_s"] > this_call["compile_s"] > 0 and this_call["train_s"] == 0 < total["train_s"]
-    # The last checkpoint precedes only the final last-k evaluation.
-    evals = ("eval_s", "eval_wait_s")
+    # The last checkpoint precedes only the final last-k evaluation and its own save's seconds.
+    evals = ("eval_s", "eval_wait_s", "save_s")
     assert {k: v for k, v in total.items() if k not in evals} == {
         k: v for k, v in meta["cost"]["timings"].items() if k not in evals
     }

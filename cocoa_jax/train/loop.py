@@ -159,6 +159,7 @@ def train(
             return {"complete": False, "epoch": end_epoch, "workdir": str(workdir)}
         return _finish(setup, run, clock)
     finally:
+        setup.store.wait()  # the last step checkpoint is on disk when train returns
         setup.run_eval.close()
 
 
@@ -171,7 +172,7 @@ def _set_up(cfg: TrainConfig, workdir: pathlib.Path, clock: RunClock, progress: 
     device_data = placement.replicated(data_lib.to_device(transitions))
     keys = RunKeys.of(cfg)
     algo_cfg = cfg.algo_config()
-    store = CheckpointStore(workdir / "checkpoints")
+    store = CheckpointStore(workdir / "checkpoints", asynchronous=True)  # writes overlap the next epochs
     cfg = curve.resolve_eval_group(
         cfg, workdir, lambda: curve.actor_bytes(models.run_algorithm(cfg.algo, obs_dim, act_dim, algo_cfg))
     )
@@ -507,7 +508,9 @@ def _save(setup: Setup, run: RunState, clock: RunClock, epoch: int) -> None:
     }
     if buffer:
         meta |= {"model_buffer": buffer, "inexact_resumes": run.inexact_resumes}
+    t0 = time.perf_counter()
     setup.store.save(epoch, tree, meta)
+    clock.add("save_s", time.perf_counter() - t0)
 
 
 def _show(bar, metrics: dict, history: list[dict]) -> None:

@@ -13,8 +13,9 @@ import numpy as np
 # counts once it saves a step checkpoint: one that stops between COCOA ensembles does not (config.json's
 # "cocoa" record has each ensemble's own seconds).
 # eval_s: the evaluations' own seconds; eval_wait_s: the part of them the run waited for (all of them unless
-# they ran in the background, beside training).
-TIMING_KEYS = ("compile_s", "train_s", "eval_s", "eval_wait_s", "cocoa_fit_s", "anchors_s")
+# they ran in the background, beside training). save_s: the step checkpoints' time in the loop (the copy to
+# host memory and the wait for the save before; the writing runs beside the next epochs).
+TIMING_KEYS = ("compile_s", "train_s", "eval_s", "eval_wait_s", "cocoa_fit_s", "anchors_s", "save_s")
 
 
 def _zero_cost() -> dict:
