@@ -220,7 +220,11 @@ def test_offlinerlkit_compat_termination():
     np.testing.assert_array_equal(envs.termination_fn("halfcheetah", offlinerlkit_compat=True)(obs17), [False, True])
 
 
-@pytest.mark.parametrize("name", envs.ENV_NAMES)
+# The time limit and the NaN guard are the stepper's, the same for every env: hopper in the suite, the others
+# (an MJX compile each, the heaviest of the suite's tests on a 2-core machine) with -m slow.
+@pytest.mark.parametrize(
+    "name", [n if n == "hopper" else pytest.param(n, marks=pytest.mark.slow) for n in envs.ENV_NAMES]
+)
 def test_truncation_at_1000_and_nan_action(name):
     env = envs.make(name)
     lanes = LANES

@@ -58,7 +58,11 @@ def scan_mean_metrics(step: Callable, state, xs, unroll: int = 1):
 
 def epoch_keys(seed_keys: jax.Array, epoch: int) -> jax.Array:
     """``[S]`` keys of one epoch: ``fold_in(seed_key_i, epoch)``."""
-    return jax.vmap(jax.random.fold_in, in_axes=(0, None))(seed_keys, epoch)
+    return _epoch_keys(seed_keys, epoch)
+
+
+# compiled once (the epoch a traced scalar): run eagerly, the vmap is traced again every epoch
+_epoch_keys = jax.jit(jax.vmap(jax.random.fold_in, in_axes=(0, None)))
 
 
 def dataset_rows(algo: algos.Algorithm, agent, data: data_lib.Batch | data_lib.LaneRows, anchors, key, n: int):
