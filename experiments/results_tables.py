@@ -43,7 +43,8 @@ class ResultsError(ValueError):
 
 
 def read_jsonl_text(path: Path) -> str:
-    """The text of a JSONL log, gzip-compressed (``.gz``: how finished runs are kept in the repository) or not."""
+    """The text of a file, gzip-decompressed if it ends in ``.gz`` (how finished runs' JSONL logs are kept in
+    the repository)."""
     return gzip.decompress(path.read_bytes()).decode() if path.suffix == ".gz" else path.read_text()
 
 
@@ -59,7 +60,7 @@ class Sources:
             path = self.dir / rel
             if not path.is_file():
                 raise ResultsError(f"{path}: file not found (named in the manifest)")
-            text = read_jsonl_text(path) if rel.endswith(".jsonl.gz") else path.read_text()
+            text = read_jsonl_text(path)  # any file: only a .gz one is decompressed
             try:
                 if rel.endswith((".jsonl", ".jsonl.gz")):
                     self._docs[rel] = [json.loads(line) for line in text.splitlines() if line.strip()]
