@@ -147,7 +147,8 @@ flags.DEFINE_enum(
     "matmul_precision",
     "default",
     ["default", "float32", "tensorfloat32", "bfloat16"],
-    "jax_default_matmul_precision for training.",
+    "Float32 matmul precision of the training epochs (updates and model rollouts; default: TF32 on a GPU). "
+    "The models' fit, the anchors and the evaluation keep the default.",
 )
 flags.DEFINE_bool(
     "layernorm",
@@ -254,6 +255,7 @@ def run_fields() -> dict:
         fused_head=FLAGS.fused_head,
         fused_head_impl=FLAGS.fused_head_impl,
         remat_head=FLAGS.remat_head,
+        matmul_precision=FLAGS.matmul_precision,
         cocoa_pipeline=CocoaPipelineConfig(dynamics_max_epochs=FLAGS.dynamics_max_epochs),
         normalize_states=FLAGS.normalize_states,
         model_buffer_checkpoint=FLAGS.model_buffer_checkpoint,
@@ -290,14 +292,10 @@ def main(argv):
 
 def set_up_process() -> None:
     """What the process-wide flags set before any training: deterministic GPU ops, the persistent
-    compilation cache, the float32 matmul precision, quieter absl logs."""
+    compilation cache, quieter absl logs."""
     if FLAGS.deterministic_gpu:
         logging.info("XLA_FLAGS=%s", use_deterministic_gpu_ops())
-    import jax
-
     use_compilation_cache(FLAGS.compilation_cache)
-    if FLAGS.matmul_precision != "default":
-        jax.config.update("jax_default_matmul_precision", FLAGS.matmul_precision)
     logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs every save at INFO
 
 

@@ -6,6 +6,7 @@ are), into a per-seed ring of 20 rows that wraps within the run. Batches are 25 
 """
 
 import contextlib
+import dataclasses
 import logging
 import types
 
@@ -255,3 +256,36 @@ def test_the_epoch_compiles_once_per_run(hopper_file, tmp_path):
 def test_rollout_period_must_divide_the_epoch(hopper_file, tmp_path):
     with pytest.raises(ValueError, match="multiple of the algorithm's rollout period"):
         train(_cfg(hopper_file, steps_per_epoch=7), tmp_path / "bad", progress=False)
+
+
+def test_matmul_precision_applies_to_the_epochs_and_their_replay_only(hopper_file, tmp_path, monkeypatch):
+    """TrainConfig.matmul_precision: the updates and rollouts compile under it, also the rollouts a resume
+    runs again; the evaluation's policy compiles under the default (as the models' fit does: outside the
+    epochs). Seen as the precision each function is traced with."""
+    seen = {"update": set(), "rollout": set(), "act": set()}
+    now = lambda: jax.config.jax_default_matmul_precision  # noqa: E731
+
+    def make_update(config, act_dim):
+        inner = _make_update(config, act_dim)
+        return lambda state, batch, key: (seen["update"].add(now()), inner(state, batch, key))[1]
+
+    def make_collect(config, obs_dim, act_dim, anchor_fn):
+        inner = _make_collect(config, obs_dim, act_dim, anchor_fn)
+        traced = lambda state, dataset, key: (seen["rollout"].add(now()), inner.rollout(state, dataset, key))[1]  # noqa: E731
+        return dataclasses.replace(inner, rollout=traced)
+
+    def make_act(config, act_dim, anchor_fn=None):
+        inner = bc.make_act(config, act_dim, anchor_fn)
+        return lambda params, obs, *a: (seen["act"].add(now()), inner(params, obs, *a))[1]
+
+    monkeypatch.setattr(TOY, "make_update", make_update)
+    monkeypatch.setattr(TOY, "make_collect", make_collect)
+    monkeypatch.setattr(TOY, "make_act", make_act)
+    cfg = _cfg(hopper_file, matmul_precision="bfloat16", model_buffer_checkpoint="replay", eval_every=1)
+    train(cfg, tmp_path / "run", progress=False, stop_after=2)
+    seen["rollout"].clear()
+    train(cfg, tmp_path / "run", progress=False)  # resumes: the record's rollouts run again first
+    assert seen["update"] == {"bfloat16"} and seen["rollout"] == {"bfloat16"}
+    assert None in seen["act"]  # the evaluation's policy (the rollouts' own act runs under bfloat16)
+    with pytest.raises(ValueError, match="matmul_precision='half'"):
+        _cfg(hopper_file, matmul_precision="half")

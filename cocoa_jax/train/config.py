@@ -15,7 +15,14 @@ EVAL_BACKENDS = ("auto", "mjx", "cpu")
 ANCHOR_MODES = ("rollout", "heuristic")
 # Fields added after runs were started: config.json records them only when they differ from their default,
 # so that those runs resume (their config.json lacks them).
-_LATER_FIELDS = {"cells": (), "anchor_mode": "rollout", "fused_head_impl": "jnp", "async_eval": None}
+_LATER_FIELDS = {
+    "cells": (),
+    "anchor_mode": "rollout",
+    "fused_head_impl": "jnp",
+    "async_eval": None,
+    "matmul_precision": "default",
+}
+MATMUL_PRECISIONS = ("default", "float32", "tensorfloat32", "bfloat16")
 MODEL_BUFFER_FORMATS = ("rows", "replay")
 MIN_EVAL_GROUP = 10  # the floor of the automatic eval_group
 EVAL_BATCH = 1024  # episodes per evaluation call the automatic eval_group aims for
@@ -77,6 +84,10 @@ class TrainConfig:
     fused_head: bool = False  # +COCOA: the bilinear block's last layer, LayerNorm and product fused (NetConfig)
     fused_head_impl: str = "jnp"  # +COCOA, fused: "jnp" (XLA, any backend) | "pallas" (Mosaic GPU, Hopper only)
     remat_head: bool = False  # +COCOA, unfused: f/g's wide outputs recomputed in the backward (NetConfig)
+    # float32 matmuls of the compiled epochs (updates, and the model rollouts between them): "default" (TF32 on
+    # a GPU), "float32" (strict), "tensorfloat32", "bfloat16". The models' fit, the anchors and the evaluation
+    # keep the default, so that runs which differ only in it share their models and their simulator.
+    matmul_precision: str = "default"
     cocoa_pipeline: CocoaPipelineConfig = CocoaPipelineConfig()
     # +COCOA, MOPO, MOBILE: a run directory whose fitted models to reuse instead of fitting them again (they
     # depend only on the data, the pipeline config, --seed and the seed index, not on the algorithm).
@@ -149,6 +160,10 @@ class TrainConfig:
             )
         if self.eval_backend not in EVAL_BACKENDS:
             raise ValueError(f"TrainConfig.eval_backend={self.eval_backend!r}: expected one of {EVAL_BACKENDS}")
+        if self.matmul_precision not in MATMUL_PRECISIONS:
+            raise ValueError(
+                f"TrainConfig.matmul_precision={self.matmul_precision!r}: expected one of {MATMUL_PRECISIONS}"
+            )
         if self.algo not in algos.registered():
             raise ValueError(f"unknown algorithm {self.algo!r}: expected one of {list(algos.registered())}")
         defaults = algos.run_defaults(self.algo)

@@ -13,6 +13,7 @@ JSONL/CSV and TensorBoard, with the resolved config saved next to them.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import hashlib
@@ -110,6 +111,14 @@ class RunState:
     inflight: curve.InFlight | None = None  # the curve group under evaluation in the background
     logger: RunLogger | None = None
     inexact_resumes: list[int] = dataclasses.field(default_factory=list)  # epochs (see train.model_buffer)
+
+
+def training_precision(cfg: TrainConfig) -> contextlib.AbstractContextManager:
+    """The float32 matmul precision of the compiled epochs (``TrainConfig.matmul_precision``); jit keys its
+    cache on it, so the fit and the evaluation, compiled outside, keep the default."""
+    if cfg.matmul_precision == "default":
+        return contextlib.nullcontext()
+    return jax.default_matmul_precision(cfg.matmul_precision)
 
 
 @functools.lru_cache(maxsize=16)
@@ -340,9 +349,10 @@ def _restore(setup: Setup, carry: Carry, clock: RunClock) -> RunState:
         agent = tree["states"].replace(cocoa=carry.agent.cocoa)
         buffer, run.inexact_resumes = tree.get("buffer"), list(meta.get("inexact_resumes", []))
         if carry.buffer is not None and buffer is None:  # saved as the record of its rollouts
-            buffer, exact = model_buffer.regenerate(
-                setup.algo, agent, tree["rollouts"], setup.data, carry.buffer, meta["model_buffer"]
-            )
+            with training_precision(cfg):  # the rollouts as the epochs made them
+                buffer, exact = model_buffer.regenerate(
+                    setup.algo, agent, tree["rollouts"], setup.data, carry.buffer, meta["model_buffer"]
+                )
             run.inexact_resumes += [] if exact else [meta["epoch"]]
         run.carry = setup.placement.seeds(Carry(agent=agent, buffer=buffer, rollouts=tree.get("rollouts")))
         run.snapshots = jax.tree.map(refill, snapshots, tree["snapshots"])
@@ -402,9 +412,10 @@ def _one_epoch(setup: Setup, run: RunState, clock: RunClock, epoch: int) -> dict
     cfg = setup.cfg
     t0 = time.perf_counter()
     lane_args = () if setup.lane_index is None else (setup.lane_index,)
-    run.carry, metrics = setup.epoch_fn(
-        run.carry, setup.data, setup.anchors, epoch_keys(setup.keys.train, epoch), *lane_args
-    )
+    with training_precision(cfg):
+        run.carry, metrics = setup.epoch_fn(
+            run.carry, setup.data, setup.anchors, epoch_keys(setup.keys.train, epoch), *lane_args
+        )
     metrics = jax.device_get(metrics)
     clock.add("compile_s" if epoch == clock.start_epoch + 1 else "train_s", time.perf_counter() - t0)
 
