@@ -313,18 +313,22 @@ class NetConfig:
 CPU_BF16_XLA_FLAG = "--xla_cpu_experimental_ynn_fusion_type="
 
 
-def check_compute_dtype_backend(compute_dtype: str) -> None:
+def check_compute_dtype_backend(
+    compute_dtype: str, platform: str | None = None, where: str = "the CPU backend"
+) -> None:
     """bf16 trunks on XLA:CPU need ``XLA_FLAGS=--xla_cpu_experimental_ynn_fusion_type=``.
 
     With jax 0.11.2, XLA:CPU's YNNPACK fusions miscompile chains of bf16 matmuls inside the vmapped
-    critic ensemble (outputs ~1e38, NaN losses; measured 2026-12-12). Disabling those fusions gives
-    correct results; the GPU backend is unaffected. Raise instead of training on garbage.
+    critic ensemble (outputs ~1e38, NaN losses; measured 2026-12-12), and CQL+COCOA's bilinear actor
+    (NaN actions). Disabling those fusions gives correct results; the GPU backend is unaffected. Raise
+    instead of running on garbage. ``platform``: where the network runs (default: JAX's default backend;
+    a GPU process also runs networks on its host CPU, e.g. the C-MuJoCo evaluator's policy).
     """
-    if compute_dtype == "float32" or jax.default_backend() != "cpu":
+    if compute_dtype == "float32" or (platform or jax.default_backend()) != "cpu":
         return
     if CPU_BF16_XLA_FLAG not in os.environ.get("XLA_FLAGS", "").split():
         raise ValueError(
-            f"NetConfig.compute_dtype={compute_dtype!r} on the CPU backend needs XLA_FLAGS={CPU_BF16_XLA_FLAG} "
+            f"NetConfig.compute_dtype={compute_dtype!r} on {where} needs XLA_FLAGS={CPU_BF16_XLA_FLAG} "
             "(set before jax starts): XLA:CPU's YNNPACK fusions miscompile bf16 matmul chains in jax 0.11.2. "
             "Use compute_dtype='float32' on CPU, or set the flag."
         )

@@ -16,7 +16,12 @@ from absl import app, flags
 
 from cocoa_jax import algos
 from cocoa_jax.cocoa.pipeline import CocoaPipelineConfig
-from experiments.xla_env import DEFAULT_COMPILATION_CACHE, use_compilation_cache, use_deterministic_gpu_ops
+from experiments.xla_env import (
+    DEFAULT_COMPILATION_CACHE,
+    use_compilation_cache,
+    use_cpu_bf16_fix,
+    use_deterministic_gpu_ops,
+)
 
 FLAGS = flags.FLAGS
 flags.DEFINE_enum("algo", "iql", list(algos.ALGORITHMS), "Base algorithm.")
@@ -291,10 +296,12 @@ def main(argv):
 
 
 def set_up_process() -> None:
-    """What the process-wide flags set before any training: deterministic GPU ops, the persistent
-    compilation cache, quieter absl logs."""
+    """What the process-wide flags set before any training: deterministic GPU ops, XLA:CPU's bf16 fix, the
+    persistent compilation cache, quieter absl logs."""
     if FLAGS.deterministic_gpu:
         logging.info("XLA_FLAGS=%s", use_deterministic_gpu_ops())
+    if FLAGS.compute_dtype == "bfloat16":  # its policy also runs on XLA:CPU (evaluation)
+        logging.info("XLA_FLAGS=%s", use_cpu_bf16_fix())
     use_compilation_cache(FLAGS.compilation_cache)
     logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs every save at INFO
 

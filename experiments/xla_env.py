@@ -16,16 +16,28 @@ def use_deterministic_gpu_ops() -> str:
     chunk). With this flag the two runs' physics-only warm-up chunk matched exactly; it costs speed
     (BENCHMARKS.md). XLA:CPU is deterministic without it.
     """
+    return _add_xla_flag(DETERMINISTIC_GPU_FLAG, "use_deterministic_gpu_ops()")
+
+
+def use_cpu_bf16_fix() -> str:
+    """Turn off XLA:CPU's YNNPACK fusions, which miscompile bf16 matmul chains in jax 0.11.2
+    (``cocoa_jax.networks.check_compute_dtype_backend``); returns the resulting XLA_FLAGS. A bf16 run needs
+    it on a GPU too: the C-MuJoCo evaluator runs the policy on the host's CPU. The GPU backend ignores it."""
+    from cocoa_jax.networks import CPU_BF16_XLA_FLAG
+
+    return _add_xla_flag(CPU_BF16_XLA_FLAG, "use_cpu_bf16_fix()")
+
+
+def _add_xla_flag(flag: str, caller: str) -> str:
     from jax._src import xla_bridge  # jax has no public "is a backend up?" query
 
     if xla_bridge.backends_are_initialized():
         raise RuntimeError(
-            "use_deterministic_gpu_ops() must run before the first JAX computation "
-            "(XLA reads XLA_FLAGS when it starts a backend)"
+            f"{caller} must run before the first JAX computation (XLA reads XLA_FLAGS when it starts a backend)"
         )
     flags = os.environ.get("XLA_FLAGS", "").split()
-    if DETERMINISTIC_GPU_FLAG not in flags:
-        flags.append(DETERMINISTIC_GPU_FLAG)
+    if flag not in flags:
+        flags.append(flag)
     os.environ["XLA_FLAGS"] = " ".join(flags)
     return os.environ["XLA_FLAGS"]
 

@@ -233,3 +233,19 @@ def test_per_policy_keys_make_each_policy_independent_of_its_batch():
     )
     np.testing.assert_array_equal(c_both["returns"][1, 0], c_one["returns"][0])
     assert len(np.unique(c_both["returns"])) == 8
+
+
+def test_the_background_evaluator_refuses_a_bf16_policy_on_the_host_without_the_cpu_fix(monkeypatch):
+    """The C-MuJoCo evaluator runs the policy on the host's CPU even where training runs on a GPU: a bf16
+    policy there needs XLA:CPU's fix (without it, NaN actions), whatever JAX's default backend."""
+    from cocoa_jax import networks as N
+    from cocoa_jax.data import parse_task
+    from cocoa_jax.train import TrainConfig
+    from cocoa_jax.train.curve import Evaluator
+
+    cfg = TrainConfig(algo="bc", task="hopper-medium-v2", compute_dtype="bfloat16", eval_backend="cpu", async_eval=True)
+    monkeypatch.setenv("XLA_FLAGS", "")  # read when the check runs
+    with pytest.raises(ValueError, match=r"host CPU.*xla_cpu_experimental_ynn_fusion_type"):
+        Evaluator(cfg, parse_task(cfg.task), None)
+    monkeypatch.setenv("XLA_FLAGS", N.CPU_BF16_XLA_FLAG)
+    Evaluator(cfg, parse_task(cfg.task), None).close()

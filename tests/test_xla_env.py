@@ -30,3 +30,36 @@ def test_deterministic_gpu_flag_reaches_xla_and_refuses_late_calls():
         [sys.executable, "-c", SCRIPT], env=env, cwd=root, capture_output=True, text=True, timeout=300
     )
     assert proc.returncode == 0 and "XLA_ENV_OK" in proc.stdout, proc.stdout[-2000:] + proc.stderr[-2000:]
+
+
+BF16_SCRIPT = textwrap.dedent("""
+    import dataclasses, sys
+    import numpy as np
+    from absl import flags
+    from experiments import train as train_cli
+    flags.FLAGS(["train", "--workdir=unused", *sys.argv[1:]])
+    train_cli.set_up_process()
+    import jax
+    from cocoa_jax import networks as N
+    net = dataclasses.replace(N.network_defaults("cql", True), compute_dtype="bfloat16", fused_head=True)
+    actor = N.make_actor(net, 3, "tanh_gaussian", 1.0)
+    obs, anchor = jax.random.normal(jax.random.key(0), (2, 64, 11))
+    N.check_compute_dtype_backend = lambda *a, **k: None  # what the evaluator's host policy got on a GPU machine
+    params = actor.init(jax.random.key(1), obs, anchor=anchor)
+    out = jax.jit(lambda p: actor.apply(p, obs, anchor=anchor))(params)
+    print("FINITE" if all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(out)) else "NOT FINITE")
+""")
+
+
+def test_a_bf16_run_turns_off_the_cpu_fusions_that_break_its_policy():
+    """--compute_dtype=bfloat16 adds XLA:CPU's fix to XLA_FLAGS: CQL+COCOA's bf16 actor on the CPU gives finite
+    actions (without it, NaN: what the C-MuJoCo evaluator's host policy produced in a GPU run)."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env.pop("XLA_FLAGS", None)
+    for argv, expected in ((["--compute_dtype=bfloat16"], "FINITE"), ([], "NOT FINITE")):
+        proc = subprocess.run(
+            [sys.executable, "-c", BF16_SCRIPT, *argv], env=env, cwd=root, capture_output=True, text=True, timeout=300
+        )
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        assert proc.stdout.strip().splitlines()[-1] == expected, (argv, proc.stdout[-500:])

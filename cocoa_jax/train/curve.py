@@ -29,6 +29,7 @@ import numpy as np
 
 from cocoa_jax import algos
 from cocoa_jax import data as data_lib
+from cocoa_jax.networks import check_compute_dtype_backend
 from cocoa_jax.train.config import TrainConfig
 
 
@@ -135,6 +136,8 @@ class Evaluator:
         # MJX evaluation runs on the accelerator that trains: in the background it would only queue behind it.
         background = cfg.async_eval if cfg.async_eval is not None else jax.default_backend() != "cpu"
         self.asynchronous = background and self.backend == "cpu" and _host() is not None
+        if self.asynchronous:  # the policy runs on the host's CPU, whatever the default backend
+            check_compute_dtype_backend(cfg.compute_dtype, "cpu", "the host CPU (the C-MuJoCo evaluator's policy)")
         self._workers = None
         self._thread: concurrent.futures.ThreadPoolExecutor | None = None
         if self.backend == "mjx":
