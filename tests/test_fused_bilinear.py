@@ -265,6 +265,7 @@ def test_bf16_head_gemms_take_bf16_operands_and_match_float64():
     assert err_z <= 1.5 * plain_z and err_g <= 1.5 * plain_g, errors
 
 
+@pytest.mark.slow  # an option off by default; its compiles are the suite's longest of this file
 def test_remat_head_same_values_and_no_row_by_n_residual():
     """remat_head: one parameter tree, the same outputs and gradients, and the backward keeps no
     [rows, T·d] tensor of f or g (it recomputes them)."""

@@ -284,7 +284,8 @@ def test_a_resumed_mopo_run_equals_a_straight_one(tmp_path):
     assert log_rows(tmp_path / "replay") == rows and again["last_k_score_per_seed"] == straight["last_k_score_per_seed"]
 
 
-@pytest.mark.parametrize("name", ["mopo", "mobile"])
+# MOBILE+COCOA is slow: its anchors and penalty compile on top of the path MOPO+COCOA checks
+@pytest.mark.parametrize("name", ["mopo", pytest.param("mobile", marks=pytest.mark.slow)])
 def test_cocoa_variants_roll_out_with_anchors_and_train(bandit, name):
     """+COCOA end to end in the trainer's epoch: the rollout stores the anchors of s and s' with its rows
     (the anchor function's values), MOBILE anchors its sampled next states, and nothing goes NaN."""

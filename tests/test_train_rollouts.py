@@ -282,9 +282,13 @@ def test_matmul_precision_applies_to_the_epochs_and_their_replay_only(hopper_fil
     monkeypatch.setattr(TOY, "make_collect", make_collect)
     monkeypatch.setattr(TOY, "make_act", make_act)
     cfg = _cfg(hopper_file, matmul_precision="bfloat16", model_buffer_checkpoint="replay", eval_every=1)
-    train(cfg, tmp_path / "run", progress=False, stop_after=2)
-    seen["rollout"].clear()
-    train(cfg, tmp_path / "run", progress=False)  # resumes: the record's rollouts run again first
+    run_algorithm.cache_clear()  # the module's other tests built the toy, with its own functions, for this config
+    try:
+        train(cfg, tmp_path / "run", progress=False, stop_after=2)
+        seen["rollout"].clear()
+        train(cfg, tmp_path / "run", progress=False)  # resumes: the record's rollouts run again first
+    finally:
+        run_algorithm.cache_clear()  # the wrapped toy stays out of later tests
     assert seen["update"] == {"bfloat16"} and seen["rollout"] == {"bfloat16"}
     assert None in seen["act"]  # the evaluation's policy (the rollouts' own act runs under bfloat16)
     with pytest.raises(ValueError, match="matmul_precision='half'"):

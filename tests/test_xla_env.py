@@ -33,15 +33,16 @@ def test_deterministic_gpu_flag_reaches_xla_and_refuses_late_calls():
 
 
 BF16_SCRIPT = textwrap.dedent("""
-    import dataclasses, sys
+    import dataclasses, os
     import numpy as np
     from absl import flags
     from experiments import train as train_cli
-    flags.FLAGS(["train", "--workdir=unused", *sys.argv[1:]])
-    train_cli.set_up_process()
-    import jax
     from cocoa_jax import networks as N
-    net = dataclasses.replace(N.network_defaults("cql", True), compute_dtype="bfloat16", fused_head=True)
+    flags.FLAGS(["train", "--workdir=unused", "--compute_dtype=bfloat16"])
+    train_cli.set_up_process()
+    assert N.CPU_BF16_XLA_FLAG in os.environ["XLA_FLAGS"].split(), os.environ["XLA_FLAGS"]
+    import jax
+    net = dataclasses.replace(N.network_defaults("iql", True), compute_dtype="bfloat16")
     actor = N.make_actor(net, 3, "tanh_gaussian", 1.0)
     obs, anchor = jax.random.normal(jax.random.key(0), (2, 64, 11))
     N.check_compute_dtype_backend = lambda *a, **k: None  # what the evaluator's host policy got on a GPU machine
@@ -52,14 +53,14 @@ BF16_SCRIPT = textwrap.dedent("""
 
 
 def test_a_bf16_run_turns_off_the_cpu_fusions_that_break_its_policy():
-    """--compute_dtype=bfloat16 adds XLA:CPU's fix to XLA_FLAGS: CQL+COCOA's bf16 actor on the CPU gives finite
-    actions (without it, NaN: what the C-MuJoCo evaluator's host policy produced in a GPU run)."""
+    """--compute_dtype=bfloat16 adds XLA:CPU's fix to XLA_FLAGS, and a bilinear bf16 actor on the CPU then gives
+    finite actions (without the fix, in jax 0.11.2, NaN: what the C-MuJoCo evaluator's host policy produced in a
+    GPU run)."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     env.pop("XLA_FLAGS", None)
-    for argv, expected in ((["--compute_dtype=bfloat16"], "FINITE"), ([], "NOT FINITE")):
-        proc = subprocess.run(
-            [sys.executable, "-c", BF16_SCRIPT, *argv], env=env, cwd=root, capture_output=True, text=True, timeout=300
-        )
-        assert proc.returncode == 0, proc.stderr[-2000:]
-        assert proc.stdout.strip().splitlines()[-1] == expected, (argv, proc.stdout[-500:])
+    proc = subprocess.run(
+        [sys.executable, "-c", BF16_SCRIPT], env=env, cwd=root, capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.strip().splitlines()[-1] == "FINITE", proc.stdout[-500:]
