@@ -19,17 +19,40 @@
 # 4. Ships the run to $OUT: if complete, NAME_small.tgz (logs, summary, plot; no checkpoints) and
 #    NAME_models.tgz (its fitted COCOA models, if any); otherwise NAME.tgz.partNN, 15 MiB pieces of
 #    the run with only its newest step checkpoint. Copy those into runs_carry/ for the next slot. A run
-#    larger than the 64 MiB a slot ships is not packed; it resumes only on this machine while it is held.
+#    larger than the 64 MiB a slot ships leaves over several calls (below).
 #    MOPO and MOBILE get --model_buffer_checkpoint=replay unless the flags choose (BUILD.md gives sizes).
 #    A run too large for one call beside the working tree and the wheels (a 4-seed MOPO or MOBILE run: ~35
 #    MiB) travels over two calls to the same warm machine: the first carries some pieces and runs
 #    `bash experiments/run_leg.sh --stage`, which copies runs_carry/* to /tmp/runs_carry (the machine's
 #    disk, kept while it is held); the slot, in the next call, carries the rest and reads both folders.
+#
+# A run larger than one call ships but at most SHIP_MAX_MIB (default 1024; CQL+COCOA at one seed: ~200 MiB)
+# is packed into /tmp/ship/NAME, and its pieces leave over several calls to the same warm machine: four
+# with the leg's call, four with each `bash experiments/run_leg.sh --ship NAME` (it says how many are
+# left). A machine the pieces go to receives them in as many `--stage` calls as the 64 MiB limit needs.
+# A call whose files did not come back: `mv /tmp/ship/NAME/sent/* /tmp/ship/NAME/`, then --ship again.
+# LEG_TMP (default /tmp) moves ds/, runs/, runs_carry/ and ship/; SHIP_LIMIT (bytes, default 64 MiB) and
+# PIECE (default 15M) are the one-call limit and the piece size (tests).
 set -u
-STAGE=/tmp/runs_carry
+SELF=$(readlink -f "$0")
+TMPROOT=${LEG_TMP:-/tmp}
+STAGE=$TMPROOT/runs_carry
+SHIP=$TMPROOT/ship
+SHIP_LIMIT=${SHIP_LIMIT:-$(( 64 * 1024 * 1024 ))}
+PIECE=${PIECE:-15M}
 if [ "${1:-}" = "--stage" ]; then
   mkdir -p $STAGE && cp -v runs_carry/* $STAGE/ && exit 0
   echo "run_leg --stage: nothing in runs_carry/ to stage"; exit 1
+fi
+if [ "${1:-}" = "--ship" ]; then  # the next four pieces of a packed run, into $OUT
+  NAME=${2:?run_leg --ship NAME}; OUT=${OUT:?set OUT to the folder to ship back}
+  mkdir -p "$SHIP/$NAME/sent" "$OUT"
+  for p in $(ls $SHIP/$NAME/$NAME.tgz.part* 2>/dev/null | sort | head -4); do
+    cp "$p" "$OUT/" && mv "$p" "$SHIP/$NAME/sent/"
+  done
+  LEFT=$(ls $SHIP/$NAME/$NAME.tgz.part* 2>/dev/null | wc -l)
+  echo "run_leg --ship $NAME: $(ls "$OUT" | grep -c "^$NAME.tgz.part") pieces in \$OUT, $LEFT left"
+  exit 0
 fi
 NAME=$1; SECONDS_TOTAL=$2; shift 2
 # A model-based run's checkpoint would hold its model buffer's rows (hopper at 4 seeds: 0.5-2 GB), more than
@@ -42,31 +65,31 @@ ROOT=$(pwd)
 OUT=${OUT:?set OUT to the folder to ship back}
 TASK=${TASK:-hopper-medium-v2}
 MARGIN=${MARGIN:-150}
-mkdir -p /tmp/runs /tmp/ds "$OUT"
+mkdir -p $TMPROOT/runs $TMPROOT/ds "$OUT"
 LOG=$OUT/log_$NAME.txt
 if [ -z "${DS:-}" ]; then
   # The task's env, kind and D4RL file name, as the library parses them (medium-replay -> medium_replay).
   read -r ENV KIND FILE < <(python3 -c "from cocoa_jax.data import parse_task; t = parse_task('$TASK'); \
 print(t.env.name, t.kind, t.d4rl_filename)") || { echo "bad TASK=$TASK"; exit 1; }
-  DS=/tmp/ds/$FILE
+  DS=$TMPROOT/ds/$FILE
   if [ ! -f "$DS" ]; then
     JAX_PLATFORMS=cpu python3 -m experiments.make_datasets --envs=$ENV --kinds=$KIND --check=false \
-      --collect_workers=$(nproc) --out=/tmp/ds > "$OUT/log_ds_$NAME.txt" 2>&1 \
+      --collect_workers=$(nproc) --out=$TMPROOT/ds > "$OUT/log_ds_$NAME.txt" 2>&1 \
       || { echo "dataset generation failed"; tail -20 "$OUT/log_ds_$NAME.txt"; exit 1; }
   fi
 fi
 sha256sum "$DS" | tee -a "$LOG"
 for carried in $STAGE/*.tgz runs_carry/*.tgz; do
-  [ -f "$carried" ] && tar xzf "$carried" -C /tmp/runs
+  [ -f "$carried" ] && tar xzf "$carried" -C $TMPROOT/runs
 done
 # The pieces in piece order, wherever each came (this call's runs_carry/ or an earlier call's stage).
 PARTS=$(ls $STAGE/$NAME.tgz.part* runs_carry/$NAME.tgz.part* 2>/dev/null | awk -F/ '{print $NF "\t" $0}' \
   | sort -u -k1,1 | cut -f2)
-if [ ! -d /tmp/runs/$NAME ] && [ -n "$PARTS" ]; then
+if [ ! -d $TMPROOT/runs/$NAME ] && [ -n "$PARTS" ]; then
   N=$(echo "$PARTS" | wc -l); LASTPART=$(echo "$PARTS" | tail -1); LASTPART=${LASTPART##*part}
   [ $((10#$LASTPART + 1)) -ne "$N" ] && { echo "leg $NAME: pieces missing: $N of $((10#$LASTPART + 1))" \
     | tee -a "$LOG"; exit 1; }
-  cat $PARTS | tar xz -C /tmp/runs && echo "restored $NAME from $N pieces" | tee -a "$LOG"
+  cat $PARTS | tar xz -C $TMPROOT/runs && echo "restored $NAME from $N pieces" | tee -a "$LOG"
 fi
 BUDGET=$(( SECONDS_TOTAL - ($(date +%s) - T0) - MARGIN ))
 echo "leg $NAME: training budget ${BUDGET} s on $(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null || echo cpu)" | tee -a "$LOG"
@@ -74,13 +97,13 @@ if [ $BUDGET -gt 30 ]; then
   # The budget stops training cleanly; the hard limit is for a stage that overruns it (a COCOA ensemble
   # longer than the one before it), so that the slot still packs what was saved before the kill.
   HARD=$(( SECONDS_TOTAL - ($(date +%s) - T0) - 15 ))
-  timeout --signal=TERM $HARD python3 -m experiments.train --task=$TASK --workdir=/tmp/runs/$NAME \
+  timeout --signal=TERM $HARD python3 -m experiments.train --task=$TASK --workdir=$TMPROOT/runs/$NAME \
     --dataset="$DS" --time_budget_s=$BUDGET "$@" >> "$LOG" 2>&1
   rc=$?
   [ $rc -eq 124 ] && echo "leg $NAME: training killed at the hard limit of ${HARD} s; packing what was saved" | tee -a "$LOG"
 fi
 tail -15 "$LOG"
-cd /tmp/runs
+cd $TMPROOT/runs
 if [ -f $NAME/summary.json ]; then
   tar czf "$OUT/${NAME}_small.tgz" --exclude=$NAME/checkpoints $NAME
   if [ -d $NAME/checkpoints/cocoa_models ] && [[ "$*" != *cocoa_models_from* ]]; then
@@ -99,13 +122,21 @@ else
   # What comes back from a slot is at most 64 MiB: a larger run is not packed (that would only cost the
   # slot minutes); it stays on this machine, where the same command resumes it while the machine is held.
   SIZE=$(du -sb "${EXCLUDE[@]}" --exclude="*.orbax-checkpoint-tmp*" $NAME 2>/dev/null | cut -f1)
-  if [ "${SIZE:-0}" -gt $(( 64 * 1024 * 1024 )) ]; then
-    echo "leg $NAME: not packed: the run is $((SIZE / 1048576)) MiB, more than the 64 MiB a slot ships" | tee -a "$LOG"
+  # (orbax writes into *.orbax-checkpoint-tmp* and renames when done: a killed save leaves only that)
+  if [ "${SIZE:-0}" -gt "$SHIP_LIMIT" ]; then
+    if [ "$SIZE" -gt $(( ${SHIP_MAX_MIB:-1024} * 1024 * 1024 )) ]; then
+      echo "leg $NAME: not packed: the run is $((SIZE / 1048576)) MiB, more than SHIP_MAX_MIB" | tee -a "$LOG"
+      ls -la "$OUT"
+      exit 0
+    fi
+    rm -rf "$SHIP/$NAME" && mkdir -p "$SHIP/$NAME"
+    tar czf - "${EXCLUDE[@]}" --exclude='*.orbax-checkpoint-tmp*' $NAME | split -b $PIECE -d - "$SHIP/$NAME/$NAME.tgz.part"
+    echo "leg $NAME: the run is $((SIZE / 1048576)) MiB, more than one call ships: packed into $SHIP/$NAME" | tee -a "$LOG"
+    bash "$SELF" --ship $NAME | tee -a "$LOG"
     ls -la "$OUT"
     exit 0
   fi
-  # (orbax writes into *.orbax-checkpoint-tmp* and renames when done: a killed save leaves only that)
-  tar czf - "${EXCLUDE[@]}" --exclude='*.orbax-checkpoint-tmp*' $NAME | split -b 15M -d - "$OUT/$NAME.tgz.part"
+  tar czf - "${EXCLUDE[@]}" --exclude='*.orbax-checkpoint-tmp*' $NAME | split -b $PIECE -d - "$OUT/$NAME.tgz.part"
   # The next slot receives the working tree, the wheels and these pieces: at most 64 MiB in all.
   PACKED=$(du -cb "$OUT/$NAME.tgz.part"* | tail -1 | cut -f1)
   # What travels is the files git does not ignore, plus the carried wheels (.whl); a local .venv or runs/
