@@ -340,7 +340,8 @@ def format_summary(summary: dict) -> str:
         f"  time{f' over {calls} calls' if calls > 1 else ''}: compile {t['compile_s']:.0f} s, "
         f"train {t['train_s']:.0f} s{f' ({speed:.0f} updates/s per seed)' if speed else ''}, "
         f"eval {t['eval_s']:.0f} s (waited for {t['eval_wait_s']:.0f} s), anchors {t['anchors_s']:.0f} s, "
-        f"frozen models {t['cocoa_fit_s']:.0f} s, checkpoints {t.get('save_s', 0.0):.0f} s; "
+        f"frozen models {t['cocoa_fit_s']:.0f} s, checkpoints {t.get('save_s', 0.0):.0f} s, "
+        f"set-up {t.get('setup_s', 0.0):.0f} s; "
         f"wall-clock {summary['wall_s']:.0f} s, "
         f"{100 * summary['eval_share']:.0f} % of it waiting for evaluation"
     )

@@ -144,6 +144,9 @@ def test_background_evaluation_equals_waiting_for_it_and_resumes_a_group_in_flig
     waited = train(dataclasses.replace(cfg, async_eval=False), tmp_path / "waited", progress=False)
     rows = log_rows(tmp_path / "waited")
     assert waited["timings"]["eval_wait_s"] == pytest.approx(waited["timings"]["eval_s"], rel=0.05, abs=0.05)
+    # the parts of the wall-clock that the run waits for, each counted once (eval_s may overlap training)
+    parts = ("compile_s", "train_s", "eval_wait_s", "cocoa_fit_s", "anchors_s", "save_s", "setup_s")
+    assert waited["timings"]["setup_s"] > 0 and sum(waited["timings"][k] for k in parts) <= waited["wall_s"]
 
     from cocoa_jax.train import curve, loop
 

@@ -150,6 +150,7 @@ def train(
     clock = RunClock(budget_s=time_budget_s)
     workdir = pathlib.Path(workdir).expanduser()
     workdir.mkdir(parents=True, exist_ok=True)
+    t_setup = time.perf_counter()
     try:
         setup, carry = _set_up(cfg, workdir, clock, progress)
     except FitInterrupted as e:
@@ -162,6 +163,8 @@ def train(
     try:
         run = _restore(setup, carry, clock)
         atomic_write_json(workdir / "config.json", setup.record)
+        inside = clock.this_call["cocoa_fit_s"] + clock.this_call["anchors_s"]  # counted on their own
+        clock.add("setup_s", time.perf_counter() - t_setup - inside)
         end_epoch = cfg.epochs if stop_after is None else min(cfg.epochs, clock.start_epoch + stop_after)
         end_epoch = _epochs(setup, run, clock, end_epoch, progress)
         if end_epoch < setup.cfg.epochs:  # stopped early; the last epoch is saved

@@ -14,8 +14,19 @@ import numpy as np
 # "cocoa" record has each ensemble's own seconds).
 # eval_s: the evaluations' own seconds; eval_wait_s: the part of them the run waited for (all of them unless
 # they ran in the background, beside training). save_s: the step checkpoints' time in the loop (the copy to
-# host memory and the wait for the save before; the writing runs beside the next epochs).
-TIMING_KEYS = ("compile_s", "train_s", "eval_s", "eval_wait_s", "cocoa_fit_s", "anchors_s", "save_s")
+# host memory and the wait for the save before; the writing runs beside the next epochs). setup_s: the rest of
+# the call's time before its first epoch (loading the data, starting the evaluator, the initial states,
+# restoring a checkpoint), less the fit and the anchors.
+TIMING_KEYS = (
+    "compile_s",
+    "train_s",
+    "eval_s",
+    "eval_wait_s",
+    "cocoa_fit_s",
+    "anchors_s",
+    "save_s",
+    "setup_s",
+)
 
 
 def _zero_cost() -> dict:
