@@ -28,7 +28,7 @@
 #
 # A run larger than one call ships but at most SHIP_MAX_MIB (default 1024; CQL+COCOA at one seed: ~200 MiB)
 # is packed into /tmp/ship/NAME, and its pieces leave over several calls to the same warm machine: four
-# with the leg's call, four with each `bash experiments/run_leg.sh --ship NAME` (it says how many are
+# with the slot's own call, four with each `bash experiments/run_leg.sh --ship NAME` (it says how many are
 # left). A machine the pieces go to receives them in as many `--stage` calls as the 64 MiB limit needs.
 # A call whose files did not come back: `mv /tmp/ship/NAME/sent/* /tmp/ship/NAME/`, then --ship again.
 # LEG_TMP (default /tmp) moves ds/, runs/, runs_carry/ and ship/; SHIP_LIMIT (bytes, default 64 MiB) and
@@ -119,24 +119,27 @@ else
   fi
   EXCLUDE=()
   for s in $STEPS; do [ "$s" != "$LAST" ] && EXCLUDE+=(--exclude=$NAME/checkpoints/steps/$s); done
-  # What comes back from a slot is at most 64 MiB: a larger run is not packed (that would only cost the
-  # slot minutes); it stays on this machine, where the same command resumes it while the machine is held.
+  # What comes back from a call is at most 64 MiB: a larger run is packed on this machine and leaves over
+  # several calls (--ship); one larger than SHIP_MAX_MIB is not packed (that would only cost the slot
+  # minutes): it stays here, where the same command resumes it while the machine is held.
   SIZE=$(du -sb "${EXCLUDE[@]}" --exclude="*.orbax-checkpoint-tmp*" $NAME 2>/dev/null | cut -f1)
-  # (orbax writes into *.orbax-checkpoint-tmp* and renames when done: a killed save leaves only that)
+  DEST=$OUT
   if [ "${SIZE:-0}" -gt "$SHIP_LIMIT" ]; then
     if [ "$SIZE" -gt $(( ${SHIP_MAX_MIB:-1024} * 1024 * 1024 )) ]; then
       echo "leg $NAME: not packed: the run is $((SIZE / 1048576)) MiB, more than SHIP_MAX_MIB" | tee -a "$LOG"
       ls -la "$OUT"
       exit 0
     fi
-    rm -rf "$SHIP/$NAME" && mkdir -p "$SHIP/$NAME"
-    tar czf - "${EXCLUDE[@]}" --exclude='*.orbax-checkpoint-tmp*' $NAME | split -b $PIECE -d - "$SHIP/$NAME/$NAME.tgz.part"
-    echo "leg $NAME: the run is $((SIZE / 1048576)) MiB, more than one call ships: packed into $SHIP/$NAME" | tee -a "$LOG"
+    DEST=$SHIP/$NAME && rm -rf "$DEST" && mkdir -p "$DEST"
+  fi
+  # (orbax writes into *.orbax-checkpoint-tmp* and renames when done: a killed save leaves only that)
+  tar czf - "${EXCLUDE[@]}" --exclude='*.orbax-checkpoint-tmp*' $NAME | split -b $PIECE -d - "$DEST/$NAME.tgz.part"
+  if [ "$DEST" != "$OUT" ]; then
+    echo "leg $NAME: the run is $((SIZE / 1048576)) MiB, more than one call ships: packed into $DEST" | tee -a "$LOG"
     bash "$SELF" --ship $NAME | tee -a "$LOG"
     ls -la "$OUT"
     exit 0
   fi
-  tar czf - "${EXCLUDE[@]}" --exclude='*.orbax-checkpoint-tmp*' $NAME | split -b $PIECE -d - "$OUT/$NAME.tgz.part"
   # The next slot receives the working tree, the wheels and these pieces: at most 64 MiB in all.
   PACKED=$(du -cb "$OUT/$NAME.tgz.part"* | tail -1 | cut -f1)
   # What travels is the files git does not ignore, plus the carried wheels (.whl); a local .venv or runs/

@@ -52,7 +52,7 @@ def test_a_run_too_large_for_one_call_leaves_over_several_and_resumes_elsewhere(
     out = _call(a, tmp_path / "out0", [*leg, "--stop_after=2"], DS=str(data))
     assert "more than one call ships: packed" in out
     pieces = sorted((tmp_path / "out0").glob("leg.tgz.part*"))
-    assert len(pieces) == 4  # the first four with the leg's call
+    assert len(pieces) == 4  # the first four with the slot's own call
     calls = 1
     while re.search(r", (\d+) left", out).group(1) != "0":  # the rest, four a call
         out = _call(a, tmp_path / f"out{calls}", ["--ship", "leg"])
