@@ -31,6 +31,7 @@
 # with the slot's own call, four with each `bash experiments/run_leg.sh --ship NAME` (it says how many are
 # left). A machine the pieces go to receives them in as many `--stage` calls as the 64 MiB limit needs.
 # A call whose files did not come back: `mv /tmp/ship/NAME/sent/* /tmp/ship/NAME/`, then --ship again.
+# Pieces can be re-cut to fit each call's room: `cat NAME.tgz.part* | split -b BYTES -d - runs_carry/NAME.tgz.part`.
 # LEG_TMP (default /tmp) moves ds/, runs/, runs_carry/ and ship/; SHIP_LIMIT (bytes, default 64 MiB) and
 # PIECE (default 15M) are the one-call limit and the piece size (tests).
 set -u
@@ -140,19 +141,21 @@ else
     ls -la "$OUT"
     exit 0
   fi
-  # The next slot receives the working tree, the wheels and these pieces: at most 64 MiB in all.
-  PACKED=$(du -cb "$OUT/$NAME.tgz.part"* | tail -1 | cut -f1)
+  # The next slot receives the working tree, the wheels and these pieces: at most 64 MiB in all, counted
+  # in the disk blocks the files take (a tree of 700 small files takes ~1 MiB more than its bytes).
+  PACKED=$(du -c --block-size=1 "$OUT/$NAME.tgz.part"* | tail -1 | cut -f1)
   # What travels is the files git does not ignore, plus the carried wheels (.whl); a local .venv or runs/
   # does not. Without git (a copy of the tree), everything under the root but runs_carry is counted.
   if git -C "$ROOT" rev-parse --git-dir > /dev/null 2>&1; then
     BESIDE=$(cd "$ROOT" && { git ls-files -co --exclude-standard -z -- . ':!runs_carry'; \
-      find .whl -type f -print0 2>/dev/null; } | du -cb --files0-from=- | tail -1 | cut -f1)
+      find .whl -type f -print0 2>/dev/null; } | du -c --block-size=1 --files0-from=- | tail -1 | cut -f1)
   else
-    BESIDE=$(du -sb --exclude=runs_carry --exclude=__pycache__ --exclude=.git "$ROOT" | cut -f1)
+    BESIDE=$(du -s --block-size=1 --exclude=runs_carry --exclude=__pycache__ --exclude=.git "$ROOT" | cut -f1)
   fi
   ROOM=$(( 64 * 1024 * 1024 - BESIDE ))
+  WHEELS=$(du -s --block-size=1 "$ROOT/.whl" 2>/dev/null | cut -f1)
   [ "$PACKED" -gt "$ROOM" ] && echo "leg $NAME: packed run is $((PACKED / 1048576)) MiB, more than the \
-$((ROOM / 1048576)) MiB that one call can carry beside the working tree and the wheels: carry it over two \
-calls (--stage, see this script's header)" | tee -a "$LOG"
+$((ROOM / 1048576)) MiB that one call can carry beside the working tree and the wheels ($(( (ROOM + ${WHEELS:-0}) \
+/ 1048576 )) MiB without the wheels): carry it over two calls (--stage, see this script's header)" | tee -a "$LOG"
 fi
 ls -la "$OUT"

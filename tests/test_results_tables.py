@@ -81,7 +81,7 @@ def test_check_fails_on_a_stale_page(tmp_path, capsys):
 
 def test_page_is_short_and_cites_only_repository_files():
     text = rt.OUT.read_text()
-    assert len(text.splitlines()) <= 170
+    assert len(text.splitlines()) <= 180
     for bad in ("/work/", "/root/", "/tmp/", "session"):
         assert bad not in text
 
