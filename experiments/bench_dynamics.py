@@ -45,6 +45,9 @@ _ELITES = flags.DEFINE_integer("num_elites", 5, "elites")
 _BATCH = flags.DEFINE_integer("batch_size", 256, "rows per member per minibatch")
 _MAX_EPOCHS = flags.DEFINE_integer("max_epochs", None, "epoch cap (default none: train to early stop)")
 _REVERT = flags.DEFINE_bool("revert_each_epoch", True, "COCOA's per-epoch revert to the best weights")
+_MAX_ROWS = flags.DEFINE_integer(
+    "max_rows", None, "fit on this many of the transitions, a fixed random subset (default: all of them)"
+)
 _UNROLL = flags.DEFINE_integer("scan_unroll", 1, "lax.scan unroll of the minibatch loop")
 _PRECISION = flags.DEFINE_enum(
     "matmul_precision", "default", ["default", "high", "highest"], "jax_default_matmul_precision (TF32 = default)"
@@ -183,6 +186,9 @@ def main(argv):
             path.parent.mkdir(parents=True, exist_ok=True)
             generate_hopper_random(path, _N.value, _WORKERS.value, _SEED.value, _ENV_BACKEND.value)
     obs, act, next_obs, rew = load_transitions(str(path))
+    if _MAX_ROWS.value is not None and _MAX_ROWS.value < obs.shape[0]:
+        keep = np.sort(np.random.default_rng(_SEED.value).choice(obs.shape[0], _MAX_ROWS.value, replace=False))
+        obs, act, next_obs, rew = (x[keep] for x in (obs, act, next_obs, rew))
     inputs, targets = dyn.make_forward_data(obs, act, next_obs, rew)
     hidden = tuple(int(h) for h in _HIDDEN.value)
     # Kit's per-layer decays for 4 hidden layers; other depths (smoke runs) spread them linearly
@@ -236,6 +242,11 @@ def main(argv):
                 "holdout_mse_per_seed": np.atleast_1d(info["holdout_mse"]).tolist(),
                 "holdout_mse_mean": float(np.mean(info["holdout_mse"])),
                 "holdout_mse_members": np.asarray(info["holdout_losses"]).tolist(),
+                # [epochs, seeds]: the mean of the 5 lowest members' holdout MSE after each epoch (the bar's)
+                "elite_holdout_mse_per_epoch": np.sort(info["history"]["holdout_mse"], axis=-1)[..., : cfg.num_elites]
+                .mean(-1)
+                .reshape(len(info["history"]["holdout_mse"]), -1)
+                .tolist(),
             }
         )
         del model
@@ -255,6 +266,7 @@ def main(argv):
         meta = {
             "dataset": str(path),
             "transitions": int(n),
+            "max_rows": _MAX_ROWS.value,
             "steps_per_epoch": steps_per_epoch,
             "device": jax.devices()[0].device_kind,
             "backend": jax.default_backend(),

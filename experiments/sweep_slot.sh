@@ -24,7 +24,7 @@ T0=$(date +%s)
 OUT=${OUT:?set OUT to the folder to ship back}
 MARGIN=${MARGIN:-60}
 PACK=${PACK:-20}  # seconds kept after a killed sweep to pack and ship
-STAGE=/tmp/runs_carry
+STAGE=${LEG_TMP:-/tmp}/runs_carry  # where run_leg.sh --stage puts pieces (it moves with LEG_TMP too)
 LOGS=$OUT/logs  # one logs.tgz at the end: a call ships back only a few files
 mkdir -p runs/ds runs/study "$LOGS"
 export COCOA_JAX_DATASET_DIR=runs/ds  # relative: no machine path in the results

@@ -148,6 +148,13 @@ flags.DEFINE_enum(
 flags.DEFINE_integer(
     "dynamics_max_epochs", None, "Cap on dynamics epochs (default: early stop only; the Kit's MOBILE uses 30)."
 )
+flags.DEFINE_bool(
+    "dynamics_revert_each_epoch",
+    True,
+    "Dynamics ensembles: after every epoch each member restarts from its best weights, as COCOA's code does "
+    "(default); false: OfflineRL-Kit's upstream training, which keeps training them and takes the best weights "
+    "once, at the end.",
+)
 flags.DEFINE_enum(
     "matmul_precision",
     "default",
@@ -261,7 +268,10 @@ def run_fields() -> dict:
         fused_head_impl=FLAGS.fused_head_impl,
         remat_head=FLAGS.remat_head,
         matmul_precision=FLAGS.matmul_precision,
-        cocoa_pipeline=CocoaPipelineConfig(dynamics_max_epochs=FLAGS.dynamics_max_epochs),
+        cocoa_pipeline=CocoaPipelineConfig(
+            dynamics_max_epochs=FLAGS.dynamics_max_epochs,
+            dynamics_revert_each_epoch=FLAGS.dynamics_revert_each_epoch,
+        ),
         normalize_states=FLAGS.normalize_states,
         model_buffer_checkpoint=FLAGS.model_buffer_checkpoint,
         replay_rollouts=FLAGS.replay_rollouts,

@@ -76,3 +76,39 @@ def test_forward_only_fit_is_the_full_fits_forward_ensemble():
     forward, info = fit_cocoa(data, keys, 2, CFG, forward_only=True)
     assert forward.seeker_params is None and set(info) == {"forward"}
     jax.tree.map(np.testing.assert_array_equal, forward.model, full.model)
+
+
+def test_revert_rule_reaches_both_ensembles_and_is_recorded_only_when_changed(tmp_path, monkeypatch):
+    """dynamics_revert_each_epoch=False fits both ensembles with OfflineRL-Kit's upstream rule; the config.json
+    of a run begun before the option existed still resumes (and shares its models) under the default, while
+    models fitted under the other rule are refused."""
+    import dataclasses
+    import json
+
+    from cocoa_jax.train import models
+    from cocoa_jax.train.config import TrainConfig
+
+    upstream = dataclasses.replace(CFG, dynamics_revert_each_epoch=False)
+    seen = []
+    real = dynamics.train_ensemble
+    monkeypatch.setattr(
+        dynamics, "train_ensemble", lambda config, *a, **kw: (seen.append(config), real(config, *a, **kw))[1]
+    )
+    _, info = fit_cocoa(_data(), jax.random.split(jax.random.key(1), 2), 2, upstream)
+    assert [c.with_reward for c in seen] == [True, False] and not any(c.revert_each_epoch for c in seen)
+    assert CocoaPipelineConfig().forward_config(11, 3).revert_each_epoch
+    assert CocoaPipelineConfig().reverse_config(11, 3).revert_each_epoch
+
+    base = dict(algo="mopo", task="hopper-medium-v2", cocoa=True)
+    old = TrainConfig(**base).record()
+    assert "dynamics_revert_each_epoch" not in old["cocoa_pipeline"]
+    assert (
+        TrainConfig(**base, cocoa_pipeline=upstream).record()["cocoa_pipeline"]["dynamics_revert_each_epoch"] is False
+    )
+    src = tmp_path / "src"
+    (src / "checkpoints" / "cocoa_models").mkdir(parents=True)
+    (src / "config.json").write_text(json.dumps({"train": old}))
+    assert models._source_run(TrainConfig(**base, cocoa_models_from=str(src)))[1] == old
+    other = dataclasses.replace(CocoaPipelineConfig(), dynamics_revert_each_epoch=False)
+    with pytest.raises(ValueError, match=r"fitted with another \['cocoa_pipeline'\]"):
+        models._source_run(TrainConfig(**base, cocoa_pipeline=other, cocoa_models_from=str(src)))

@@ -245,6 +245,9 @@ def test_run_defaults_follow_the_kit_scripts():
         (["--algo=iql"], nets, "False orthogonal 256 256"),
         (["--algo=iql", "--layernorm"], nets, "True orthogonal 256 256"),
         (["--algo=cql", "--layernorm"], nets, "True torch 256 256 256"),
+        # the dynamics' revert rule: COCOA's per-epoch revert unless the flag says upstream's
+        (["--algo=mopo"], "c.cocoa_pipeline.dynamics_revert_each_epoch", "True"),
+        (["--algo=mopo", "--nodynamics_revert_each_epoch"], "c.cocoa_pipeline.dynamics_revert_each_epoch", "False"),
     )
     got = _cli_configs([(args, fields) for args, fields, _ in cases])
     assert got == [want.split() for _, _, want in cases]

@@ -42,6 +42,9 @@ class CocoaPipelineConfig:
     dynamics_members: int = 7
     dynamics_elites: int = 5
     dynamics_max_epochs: int | None = None  # None: train to early stop (reference)
+    # True: COCOA's fork, every member restarts from its best weights after each epoch (load_save in the
+    # loop); False: OfflineRL-Kit upstream, members train on and take their best weights once, at the end.
+    dynamics_revert_each_epoch: bool = True
     reverse: ReverseRolloutConfig = ReverseRolloutConfig()
     seeker: SeekerConfig = SeekerConfig()
 
@@ -63,6 +66,7 @@ class CocoaPipelineConfig:
             num_members=self.dynamics_members,
             num_elites=self.dynamics_elites,
             max_epochs=self.dynamics_max_epochs,
+            revert_each_epoch=self.dynamics_revert_each_epoch,
         )
 
 

@@ -22,6 +22,8 @@ _LATER_FIELDS = {
     "async_eval": None,
     "matmul_precision": "default",
 }
+# The same for fields of the nested CocoaPipelineConfig ("cocoa_pipeline" in config.json).
+_LATER_PIPELINE_FIELDS = {"dynamics_revert_each_epoch": True}
 MATMUL_PRECISIONS = ("default", "float32", "tensorfloat32", "bfloat16")
 MODEL_BUFFER_FORMATS = ("rows", "replay")
 MIN_EVAL_GROUP = 10  # the floor of the automatic eval_group
@@ -29,6 +31,16 @@ EVAL_BATCH = 1024  # episodes per evaluation call the automatic eval_group aims 
 # The automatic eval_group keeps its [G, S] actor buffer (on the device and in every checkpoint) under
 # this: CQL+COCOA's 8192-wide actor is 19 MB a seed, so 4 seeds get groups of 3, not 26.
 MAX_CURVE_BUFFER_BYTES = 256 * 2**20
+
+
+def pipeline_record(pipeline: CocoaPipelineConfig) -> dict[str, Any]:
+    """The pipeline config as config.json records it: ``_LATER_PIPELINE_FIELDS`` only when not at their
+    defaults (what guards a resume and a ``cocoa_models_from`` reuse)."""
+    out = jsonable(pipeline)
+    for name, default in _LATER_PIPELINE_FIELDS.items():
+        if getattr(pipeline, name) == default:
+            del out[name]
+    return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,6 +129,7 @@ class TrainConfig:
         for name, default in _LATER_FIELDS.items():
             if getattr(self, name) == default:
                 del out[name]
+        out["cocoa_pipeline"] = pipeline_record(self.cocoa_pipeline)
         return out
 
     def cell_list(self) -> tuple[LaneCell, ...]:

@@ -34,7 +34,7 @@ from cocoa_jax.cocoa.anchors import (
     seeds_dataset_anchors_calls,
 )
 from cocoa_jax.cocoa.pipeline import ENSEMBLE_STAGES, cocoa_state_template, fit_cocoa
-from cocoa_jax.run_io import CheckpointStore, config_diff, jsonable
+from cocoa_jax.run_io import CheckpointStore, config_diff
 from cocoa_jax.train.config import TrainConfig
 from cocoa_jax.train.dataset import fingerprint
 from cocoa_jax.train.progress import progress_bar
@@ -175,9 +175,10 @@ def _source_run(cfg: TrainConfig) -> tuple[str, dict, CheckpointStore]:
         raise ValueError(f"{where}: that run has no fitted models (was it a +COCOA or model-based run past its start?)")
     if cfg.cocoa and not src_train.get("cocoa"):
         raise ValueError(f"{where}: that run fitted only a forward ensemble; +COCOA needs a +COCOA run's models")
+    record = cfg.record()
     diff = config_diff(
         {k: src_train.get(k) for k in ("seed", "cocoa_pipeline")},
-        {k: jsonable(getattr(cfg, k)) for k in ("seed", "cocoa_pipeline")},
+        {k: record[k] for k in ("seed", "cocoa_pipeline")},
     )
     if diff:
         raise ValueError(f"{where}: its models were fitted with another {diff}; they would not be this run's")
