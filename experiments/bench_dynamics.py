@@ -242,9 +242,8 @@ def main(argv):
                 "holdout_mse_per_seed": np.atleast_1d(info["holdout_mse"]).tolist(),
                 "holdout_mse_mean": float(np.mean(info["holdout_mse"])),
                 "holdout_mse_members": np.asarray(info["holdout_losses"]).tolist(),
-                # [epochs, seeds]: the mean of the 5 lowest members' holdout MSE after each epoch (the bar's)
-                "elite_holdout_mse_per_epoch": np.sort(info["history"]["holdout_mse"], axis=-1)[..., : cfg.num_elites]
-                .mean(-1)
+                # [epochs, seeds]: the elites' mean holdout MSE after each epoch (the bar's)
+                "elite_holdout_mse_per_epoch": dyn.elite_holdout_mse(info["history"]["holdout_mse"], cfg.num_elites)
                 .reshape(len(info["history"]["holdout_mse"]), -1)
                 .tolist(),
             }

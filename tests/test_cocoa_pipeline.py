@@ -94,7 +94,7 @@ def test_revert_rule_reaches_both_ensembles_and_is_recorded_only_when_changed(tm
     monkeypatch.setattr(
         dynamics, "train_ensemble", lambda config, *a, **kw: (seen.append(config), real(config, *a, **kw))[1]
     )
-    _, info = fit_cocoa(_data(), jax.random.split(jax.random.key(1), 2), 2, upstream)
+    fit_cocoa(_data(), jax.random.split(jax.random.key(1), 2), 2, upstream)
     assert [c.with_reward for c in seen] == [True, False] and not any(c.revert_each_epoch for c in seen)
     assert CocoaPipelineConfig().forward_config(11, 3).revert_each_epoch
     assert CocoaPipelineConfig().reverse_config(11, 3).revert_each_epoch

@@ -22,6 +22,7 @@ from cocoa_jax.dynamics.ensemble import (
 )
 from cocoa_jax.dynamics.training import (
     TrainState,
+    elite_holdout_mse,
     holdout_size,
     make_forward_data,
     make_reverse_data,
@@ -37,6 +38,7 @@ __all__ = [
     "TrainState",
     "apply_network",
     "deterministic_step",
+    "elite_holdout_mse",
     "elite_mean_step",
     "forward_config",
     "holdout_size",

@@ -378,6 +378,11 @@ def _progress_bar(config: EnsembleConfig, desc: str | None):
     return tqdm(desc=desc or ("reverse dynamics" if not config.with_reward else "dynamics"), unit="epoch")
 
 
+def elite_holdout_mse(holdout_mse: np.ndarray, num_elites: int) -> np.ndarray:
+    """The mean of the ``num_elites`` lowest members' holdout MSE (last axis: members), as the bar shows it."""
+    return np.sort(holdout_mse, axis=-1)[..., :num_elites].mean(-1)
+
+
 def _epochs_to_early_stop(
     config: EnsembleConfig,
     epoch_c: Callable,
@@ -397,7 +402,7 @@ def _epochs_to_early_stop(
         if progress_fn is not None:
             progress_fn(len(history), metrics)
         if bar is not None:
-            elite_mse = np.sort(metrics["holdout_mse"], axis=-1)[..., : config.num_elites].mean(-1)
+            elite_mse = elite_holdout_mse(metrics["holdout_mse"], config.num_elites)
             bar.set_postfix(holdout=np.array2string(np.atleast_1d(elite_mse), precision=4), training=int(active.sum()))
             bar.update(1)
         if not active.any():

@@ -33,12 +33,11 @@ EVAL_BATCH = 1024  # episodes per evaluation call the automatic eval_group aims 
 MAX_CURVE_BUFFER_BYTES = 256 * 2**20
 
 
-def pipeline_record(pipeline: CocoaPipelineConfig) -> dict[str, Any]:
-    """The pipeline config as config.json records it: ``_LATER_PIPELINE_FIELDS`` only when not at their
-    defaults (what guards a resume and a ``cocoa_models_from`` reuse)."""
-    out = jsonable(pipeline)
-    for name, default in _LATER_PIPELINE_FIELDS.items():
-        if getattr(pipeline, name) == default:
+def _record(config: Any, later_fields: dict[str, Any]) -> dict[str, Any]:
+    """``config`` as JSON, without those of ``later_fields`` that are at their defaults."""
+    out = jsonable(config)
+    for name, default in later_fields.items():
+        if getattr(config, name) == default:
             del out[name]
     return out
 
@@ -125,12 +124,7 @@ class TrainConfig:
     def record(self) -> dict[str, Any]:
         """The config as JSON (config.json's "train"); the fields of ``_LATER_FIELDS`` only when they differ
         from their defaults, so that the runs started before those fields existed resume."""
-        out = jsonable(self)
-        for name, default in _LATER_FIELDS.items():
-            if getattr(self, name) == default:
-                del out[name]
-        out["cocoa_pipeline"] = pipeline_record(self.cocoa_pipeline)
-        return out
+        return _record(self, _LATER_FIELDS) | {"cocoa_pipeline": _record(self.cocoa_pipeline, _LATER_PIPELINE_FIELDS)}
 
     def cell_list(self) -> tuple[LaneCell, ...]:
         """The cells this run trains as lanes (one when ``cells`` is empty)."""
